@@ -40,26 +40,30 @@ def texture(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
     """A procedural RGB texture (H, W, 3) uint8 of a randomly chosen kind."""
     kind = int(rng.integers(4))
     c0, c1 = _colour(rng), _colour(rng)
+    # pixel coordinates as a row and a column that broadcast (no (H, W) grids)
+    ys = np.arange(height, dtype=np.float32)[:, None]
+    xs = np.arange(width, dtype=np.float32)[None, :]
     if kind == 0:  # two-colour fractal noise
-        t = value_noise(rng, width, height)[..., None]
+        t = value_noise(rng, width, height)
     elif kind == 1:  # stripes at a random angle and frequency
         ang, freq = rng.uniform(0, np.pi), rng.uniform(0.02, 0.2)
-        yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
-        t = (0.5 + 0.5 * np.sin((xx * np.cos(ang) + yy * np.sin(ang)) * freq))[..., None]
+        t = 0.5 + 0.5 * np.sin((xs * np.cos(ang) + ys * np.sin(ang)) * freq)
     elif kind == 2:  # checkerboard
         cell = int(rng.integers(6, 60))
-        yy, xx = np.mgrid[0:height, 0:width]
-        t = (((xx // cell) + (yy // cell)) % 2).astype(np.float32)[..., None]
+        xi, yi = np.arange(width)[None, :] // cell, np.arange(height)[:, None] // cell
+        t = ((xi + yi) % 2).astype(np.float32)
     else:  # gradient with noise
-        yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
         ang = rng.uniform(0, 2 * np.pi)
-        g = xx * np.cos(ang) + yy * np.sin(ang)
+        g = xs * np.cos(ang) + ys * np.sin(ang)
         g = (g - g.min()) / max(float(np.ptp(g)), 1e-6)
-        t = (0.7 * g + 0.3 * value_noise(rng, width, height))[..., None]
-    t = t.astype(np.float32)
+        t = 0.7 * g + 0.3 * value_noise(rng, width, height)
+    t = t.astype(np.float32)[..., None]
     img = c0.astype(np.float32) + (c1 - c0).astype(np.float32) * t
-    img += np.float32(4.0) * rng.standard_normal((height, width, 1), dtype=np.float32)  # sensor-like grain
-    return np.clip(img, 0, 255).astype(np.uint8)
+    grain = rng.standard_normal((height, width, 1), dtype=np.float32)  # sensor-like grain
+    grain *= np.float32(4.0)
+    img += grain
+    np.clip(img, 0, 255, out=img)
+    return img.astype(np.uint8)
 
 
 class ProceduralBackgrounds:

@@ -26,8 +26,8 @@ rows; other drivers put samples elsewhere). So the engine
 
 Both are done by replacing two methods of pyrender's (pinned) ``Renderer`` on
 the instance (:func:`_configure_viewport`, :func:`_read_framebuffer`); the
-read-back also linearises depth in one vectorised expression instead of
-pyrender's boolean indexing.
+read-back linearises depth at covered pixels only, and a silhouette pass
+(:meth:`Engine.render_mask`) skips linearising altogether.
 """
 
 from __future__ import annotations
@@ -211,6 +211,20 @@ class Engine:
         self._show_only(keys)
         return self.renderer.render(self.scene, flags=self._pr.RenderFlags.DEPTH_ONLY)
 
+    def render_mask(self, keys: list[str]) -> np.ndarray:
+        """The (H, W) bool silhouette of ``keys`` alone: a depth-only pass without linearising depth.
+
+        Exactly ``render_depth(keys) > 0``, cheaper.
+        """
+        self._show_only(keys)
+        self._inner._pvbench_mask_only = True
+        try:
+            out = self.renderer.render(self.scene, flags=self._pr.RenderFlags.DEPTH_ONLY)
+        finally:
+            self._inner._pvbench_mask_only = False
+        # OSMesa (no framebuffer objects) reads depth through pyrender's own path
+        return out if out.dtype == np.bool_ else out > 0
+
     def _show_only(self, keys: list[str]) -> None:
         wanted = set(keys)
         for key, node in self._nodes.items():
@@ -269,15 +283,29 @@ def _read_framebuffer(self, scene, flags):
     GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb)
     buf = GL.glReadPixels(0, 0, width, height, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT)
     raw = np.frombuffer(buf, dtype=np.float32).reshape(height, width)[::-1]
+    if getattr(self, "_pvbench_mask_only", False):
+        return raw < np.float32(1.0)
     cam = scene.main_camera_node.camera
-    n, f = np.float32(cam.znear), np.float32(cam.zfar)
-    ndc = raw * np.float32(2.0) - np.float32(1.0)
-    depth = np.where(raw < 1.0, (np.float32(2.0) * n * f) / (f + n - ndc * (f - n)), np.float32(0.0))
+    depth = _linear_depth(raw, np.float32(cam.znear), np.float32(cam.zfar))
     if flags & RenderFlags.DEPTH_ONLY:
         return depth
     cbuf = GL.glReadPixels(0, 0, width, height, fmt, GL.GL_UNSIGNED_BYTE)
     color = np.frombuffer(cbuf, dtype=np.uint8).reshape(height, width, channels)[::-1]
     return np.ascontiguousarray(color), depth
+
+
+def _linear_depth(raw: np.ndarray, n: np.float32, f: np.float32) -> np.ndarray:
+    """Window depth in [0, 1] (1 = nothing) -> metres (0 = nothing), float32.
+
+    The perspective formula is evaluated only at covered pixels (objects take a
+    few percent of an image), with the same float32 operations at each pixel
+    as the whole-image expression, so the values are the same.
+    """
+    fg = raw < np.float32(1.0)
+    depth = np.zeros(raw.shape, np.float32)
+    ndc = raw[fg] * np.float32(2.0) - np.float32(1.0)
+    depth[fg] = (np.float32(2.0) * n * f) / (f + n - ndc * (f - n))
+    return depth
 
 
 def _stable_osmesa_context_ids() -> None:

@@ -13,8 +13,10 @@ Per image (all draws from the image's own generator):
    in front of it so that together they hide the requested fraction
    (:mod:`pvbench.occluders.placement`): a 3D occluder's silhouette comes from
    a depth-only pass, is shifted in the image to cover the wanted pixel count
-   without touching another target, moved in 3D accordingly and re-measured
-   once (perspective changes its shape slightly); a patch is shifted the same way;
+   without touching another target and moved in 3D accordingly; only when it
+   ends up within ``CLEARANCE_PX`` of another target is it re-rendered and
+   re-measured (perspective changes its shape slightly), otherwise the shifted
+   silhouette stands for it; a patch is shifted the same way;
 4. one colour + depth pass of the whole scene over a background; a target's
    visible mask is where the scene's depth equals its own depth, minus the
    patches; the measured occlusion is ``1 - visible / full``.
@@ -28,6 +30,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from pvbench.dataset.labels import ImageLabel, Sample, TargetLabel
@@ -49,6 +52,28 @@ MAX_ATTEMPTS = 40
 #: Placement aims this close to the requested occlusion (the acceptance tolerance is wider).
 AIM = 0.015
 DEPTH_EQ = 1e-4  # metres: "same surface" when comparing depths
+#: An occluder moved to its chosen place is re-rendered (not predicted from the
+#: shifted silhouette) when it comes this close to another target.
+CLEARANCE_PX = 4
+
+
+def shift_mask(mask: np.ndarray, dx: int, dy: int) -> np.ndarray:
+    """``mask`` moved by ``(dx, dy)`` pixels (x right, y down); what leaves the image is dropped."""
+    out = np.zeros_like(mask)
+    H, W = mask.shape
+    if abs(dx) >= W or abs(dy) >= H:
+        return out
+    out[max(0, dy) : H + min(0, dy), max(0, dx) : W + min(0, dx)] = mask[
+        max(0, -dy) : H + min(0, -dy), max(0, -dx) : W + min(0, -dx)
+    ]
+    return out
+
+
+def _grow(mask: np.ndarray, px: int) -> np.ndarray:
+    """``mask`` dilated by a ``(2 px + 1)`` square."""
+    if not mask.any():
+        return mask
+    return cv2.dilate(mask.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)) > 0
 
 
 def image_seed(dataset_seed: int, split: str, index: int) -> int:
@@ -286,7 +311,7 @@ class ObjectScene:
         T = make_transform(occ.R, centre)
         for _ in range(2):  # place, then re-measure once with the true silhouette
             eng.place(occ.key, T, scale)
-            sil = eng.render_depth([occ.key]) > 0
+            sil = eng.render_mask([occ.key])
             covered = int((sil & t.visible).sum())
             if abs(covered - need) <= tol and not (sil & others).any():
                 t.visible &= ~sil
@@ -297,8 +322,18 @@ class ObjectScene:
             T = T.copy()
             T[0, 3] += p.dx * T[2, 3] / cam.fx
             T[1, 3] += p.dy * T[2, 3] / cam.fy
+            moved = shift_mask(sil, p.dx, p.dy)
+            if not (_grow(moved, CLEARANCE_PX) & others).any():
+                # Far from every other target, the shifted silhouette stands in for a
+                # re-render: a shift parallel to the image plane moves the silhouette
+                # almost rigidly (by a pixel or two at its near and far ends), well
+                # inside the gap between AIM and the acceptance tolerance; the final
+                # pass measures the real occlusion of every target anyway.
+                eng.place(occ.key, T, scale)
+                t.visible &= ~moved
+                return occ.key
         eng.place(occ.key, T, scale)
-        sil = eng.render_depth([occ.key]) > 0
+        sil = eng.render_mask([occ.key])
         covered = int((sil & t.visible).sum())
         if abs(covered - need) <= 2 * tol and not (sil & others).any():
             t.visible &= ~sil
