@@ -220,6 +220,67 @@ def paired_table(df: pd.DataFrame, protocol: str, metric: tuple[str, str, str]) 
                  ["exact two-sided McNemar test on the same targets; p < 0.05: the difference is unlikely to be chance."], long)
 
 
+def _bootstrap_stat(x: np.ndarray, stat, seed: int, n_boot: int = BOOTSTRAP) -> tuple[float, float, float]:
+    """``stat(x)`` with a percentile 95% bootstrap CI (NaN for an empty ``x``)."""
+    if len(x) == 0:
+        return float("nan"), float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(x), size=(n_boot, len(x)))
+    boots = stat(x[idx], axis=1)
+    lo, hi = np.percentile(boots, [2.5, 97.5], method="nearest")  # no interpolation: inf stays inf
+    return float(stat(x)), float(lo), float(hi)
+
+
+def diagnostics_table(df: pd.DataFrame, protocol: str) -> Table:
+    """What the networks get right short of a pose: masks, keypoints, and a paired test on keypoints.
+
+    Per method: targets, % with a pose, mean mask IoU and median keypoint
+    error (px, voted keypoints vs the projected ground truth; a target without
+    keypoints counts as infinitely far) with 95% bootstrap CIs, and a paired
+    Wilcoxon signed-rank test of the keypoint error against ``pvnet`` on the
+    same targets. These tell variants apart while pose accuracy is still near
+    zero (short CPU training).
+    """
+    from scipy.stats import wilcoxon
+
+    sub = df[df["protocol"] == protocol]
+    keys = ["object", "scene_id", "im_id", "gt_id"]
+    methods = _methods(sub)
+    base = sub[sub["method"] == "pvnet"].set_index(keys)["kp_err_px"] if "pvnet" in methods else None
+    header = ["method", "targets", "pose found %", "mean mask IoU", "median keypoint error (px)",
+              "median change vs pvnet (px)", "Wilcoxon p"]
+    rows, long = [], []
+    for m in methods:
+        s = sub[sub["method"] == m]
+        iou = s["mask_iou"].fillna(0.0).to_numpy(np.float64)
+        kp = s["kp_err_px"].fillna(np.inf).to_numpy(np.float64)
+        i_v, i_lo, i_hi = _bootstrap_stat(iou, np.mean, _seed(protocol, "iou", m))
+        k_v, k_lo, k_hi = _bootstrap_stat(kp, np.median, _seed(protocol, "kp", m))
+        change, p = "-", "-"
+        rec = {"protocol": protocol, "method": m, "targets": len(s), "pose_found": 100 * float(s["pose_found"].mean()),
+               "mask_iou": i_v, "mask_iou_lo": i_lo, "mask_iou_hi": i_hi, "kp_median": k_v, "kp_lo": k_lo, "kp_hi": k_hi,
+               "kp_change_vs_pvnet": np.nan, "wilcoxon_p": np.nan}
+        if base is not None and m not in ("pvnet", "oracle"):
+            other = s.set_index(keys)["kp_err_px"]
+            common = base.index.intersection(other.index)
+            a = other.loc[common].fillna(np.inf).to_numpy(np.float64)
+            b = base.loc[common].fillna(np.inf).to_numpy(np.float64)
+            both = np.isfinite(a) & np.isfinite(b)
+            d = a[both] - b[both]
+            if len(d) and np.any(d != 0):
+                rec["kp_change_vs_pvnet"] = float(np.median(d))
+                rec["wilcoxon_p"] = float(wilcoxon(a[both], b[both]).pvalue)
+                change, p = f"{rec['kp_change_vs_pvnet']:+.1f} (n={len(d)})", f"{rec['wilcoxon_p']:.3g}"
+        fmt = lambda v, lo, hi, f: "-" if np.isnan(v) else f"{v:{f}} [{lo:{f}}, {hi:{f}}]"
+        rows.append([m, str(len(s)), f"{rec['pose_found']:.0f}", fmt(i_v, i_lo, i_hi, ".2f"),
+                     fmt(k_v, k_lo, k_hi, ".1f"), change, p])
+        long.append(rec)
+    return Table(f"{protocol}-diagnostics", f"{protocol}: masks and keypoints (short of a pose)", header, rows,
+                 ["95% bootstrap CIs in brackets; a target without voted keypoints counts as infinitely far (so a median can be inf).",
+                  "change vs pvnet: median of the paired differences over targets where both have keypoints (negative: closer); "
+                  "Wilcoxon signed-rank test on those pairs."], long)
+
+
 def occlusion_table(df: pd.DataFrame, protocol: str) -> tuple[Table, pd.DataFrame]:
     sub = df[df["protocol"] == protocol].copy()
     labels = [f"{lo:.1f}-{min(hi, 1.0):.1f}" for lo, hi in zip(OCCLUSION_BINS[:-1], OCCLUSION_BINS[1:])]
@@ -398,6 +459,7 @@ def build(results: pd.DataFrame, out: Path, protocol_refs: dict[str, str | None]
             paired = paired_table(df, protocol, metric)
             if paired is not None:
                 emit(paired)
+        emit(diagnostics_table(df, protocol))
         occ, occ_data = occlusion_table(df, protocol)
         emit(occ)
         if not occ_data.empty:

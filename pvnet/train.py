@@ -14,7 +14,7 @@ can be overridden, e.g. ``--epochs``, ``--steps``, ``--batch-size``, ``--lr``,
 profile   scale   crop    width batch length                  lr (Adam)      schedule
 ========= ======= ======= ===== ===== ======================= ============== ============
 ``tiny``  0.25    64x64   0.25  8     200 steps               5e-3           warm-up 10, cosine
-``cpu``   0.5     96x96   0.5   16    1500 steps              1e-3           warm-up 50, cosine
+``cpu``   0.5     96x96   0.5   16    6000 steps              2e-3           warm-up 50, cosine
 ``paper`` 1.0     480x640 1.0   32/20 200/100 epochs          1e-3           x0.5 / 20 epochs
 ========= ======= ======= ===== ===== ======================= ============== ============
 
@@ -29,16 +29,30 @@ as CoS-PVNet (:class:`~pvbench.pvnet.data.AugmentConfig`). Neither paper
 uses weight decay or mixed precision; ``--amp bf16`` is available.
 
 ``tiny`` and ``cpu`` are ours: a fixed number of steps, not epochs, so their
-time does not grow with the dataset. ``tiny`` is the CI run: on 16 images it
-ends at a quarter to a half of its first-step loss, in 15-70 s per variant on
-these 2 (shared) cores. ``cpu`` is a real run, the same steps for every
-variant so they compare: measured (2 shared cores, load 1-3) at ~40 images/s
-for ``pvnet`` (~10 min) and ~17 images/s for ``pvnet-vc`` and ``cos-pvnet``
-(~23-25 min). With so few steps a short linear warm-up and a cosine decay to 2%
-of the initial lr replace the papers' step schedule, which assumes 100-200
-epochs; ``tiny`` uses a higher lr (5e-3) to learn visibly in 200 steps.
+time does not grow with the dataset, and bf16 autocast where the CPU computes
+it natively (``amp="auto"``: AVX512-BF16 / AMX, about 2x faster training than
+fp32 here; fp32 elsewhere). ``tiny`` is the CI run (seconds per variant).
+``cpu`` is a real run, the same steps for every variant so they compare:
+about 80 images/s for ``pvnet`` (20 min) and 65 for ``cos-pvnet`` (25 min)
+on these 2 cores. With so few steps a short linear warm-up and a cosine decay
+to 2% of the initial lr replace the papers' step schedule, which assumes
+100-200 epochs, and the initial lr is higher (2e-3; ``tiny`` 5e-3): at 1e-3
+the segmentation of a 1,500-step run stayed too weak to survive evaluation.
 ``cpu`` uses scale 0.5 rather than 0.25: LINEMOD-sized objects (~90 px at
 640x480) would be ~22 px at 0.25, under three cells of the stride-8 features.
+
+Crops much smaller than the paper's images change two things, set per profile:
+CoS-PVNet's weight self-learning branches use dilations (1, 2, 4) on the
+``cpu`` crop's 12x12 stride-8 map and (1, 2, 3) on ``tiny``'s 8x8 one, about
+the same share of the map as the paper's (6, 12, 18) of a 60x80 map (at 6,
+12, 18 the taps of a 12x12 map fall in the zero padding in training, and on
+real features at test time). And the losses (``loss_scale``, default
+``"channel-mean"``): ``lambda_vec = 1 / (2K)`` and ``lambda_e = 1 / K``, so the
+vector and confidence terms are means over their channels, as PVNet's
+reference implementation computes its vector loss. Neither paper gives
+coefficients; with the plain sums (every lambda 1, ``loss_scale="sum"``) the
+18 vector channels drown the segmentation term, and a short run's CoS-PVNet
+predicts no object pixel at all.
 
 Strategies (``strategy``):
 
@@ -64,8 +78,8 @@ run continues exactly where the uninterrupted one would be. On CUDA the
 bilinear upsampling backward has no deterministic kernel, so there it runs
 with ``warn_only=True`` and bit-identity is not promised.
 
-Losses: :func:`pvbench.pvnet.losses.total_loss` with weights 1; ``pvnet-vc``'s
-``u_d`` is scaled by ``1 / input_scale`` (it is defined per pixel of the
+Losses: :func:`pvbench.pvnet.losses.total_loss` with the profile's weights
+(above); ``pvnet-vc``'s ``u_d`` is scaled by ``1 / input_scale`` (it is defined per pixel of the
 network input).
 """
 
@@ -127,7 +141,8 @@ __all__ = [
 ]
 
 STRATEGIES = ("full", "vc-head")
-_AMP = ("none", "bf16")
+_AMP = ("none", "bf16", "auto")
+_LOSS_SCALES = ("channel-mean", "sum")
 _SCHEDULES = ("step", "cosine", "constant")
 
 
@@ -155,12 +170,23 @@ class Profile:
         lr_final_factor: the cosine schedule's final factor.
         warmup_steps: linear warm-up from lr / warmup_steps.
         augment: :class:`~pvbench.pvnet.data.AugmentConfig`.
-        amp: ``"none"`` (fp32) or ``"bf16"`` (autocast).
+        amp: ``"none"`` (fp32), ``"bf16"`` (autocast) or ``"auto"``: bf16
+            where the device computes it natively (a CUDA GPU with bf16, a
+            CPU with AVX512-BF16 / AMX, where it trains ~2x faster), else fp32
+            (emulated bf16 is slower than fp32).
         num_workers: data-loading processes (0: in the training process).
         cache_images: keep decoded, resized images in memory.
         checkpoint_every: save every this many steps (0: every epoch for an
             epoch-based profile, else only at the end).
         per_variant: ``((variant, ((field, value), ...)), ...)`` overrides.
+        loss_scale: ``"channel-mean"`` (default): ``lambda_vec = 1 / (2K)`` and
+            ``lambda_e = 1 / K``, so the vector and confidence terms are means
+            over their channels as PVNet's reference implementation computes
+            its vector loss (the papers write the sums and give no
+            coefficients); ``"sum"``: every lambda 1.
+        model_options: ``((name, value), ...)`` extra ``create_model`` options
+            (stored in the checkpoint's model config), e.g. CoS-PVNet's
+            ``wsl_rates`` for crops smaller than the paper's images.
         source: where the settings come from.
     """
 
@@ -185,6 +211,8 @@ class Profile:
     cache_images: bool = True
     checkpoint_every: int = 0
     per_variant: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
+    model_options: tuple[tuple[str, Any], ...] = ()
+    loss_scale: str = "channel-mean"
     source: str = ""
 
     def __post_init__(self) -> None:
@@ -206,6 +234,8 @@ class Profile:
             )
         if self.lr_schedule not in _SCHEDULES:
             raise PvbenchError(f"profile '{self.name}': lr schedule must be one of {', '.join(_SCHEDULES)}")
+        if self.loss_scale not in _LOSS_SCALES:
+            raise PvbenchError(f"profile '{self.name}': loss_scale must be one of {', '.join(_LOSS_SCALES)}")
         if self.amp not in _AMP:
             raise PvbenchError(f"profile '{self.name}': amp must be one of {', '.join(_AMP)}, got {self.amp!r}")
         if self.num_workers < 0 or self.warmup_steps < 0 or self.checkpoint_every < 0:
@@ -274,14 +304,16 @@ register_profile(Profile(
     name="tiny",
     description="CI smoke run: lowers the loss well below its start in under a minute per variant on 2 CPU cores",
     input_scale=0.25, crop=(64, 64), width=0.25, batch_size=8, epochs=None, steps=200,
-    lr=5e-3, lr_schedule="cosine", warmup_steps=10,
+    lr=5e-3, lr_schedule="cosine", warmup_steps=10, amp="auto",
+    per_variant=(("cos-pvnet", (("model_options", (("wsl_rates", (1, 2, 3)),)),)),),
     source="ours (papers' augmentation)",
 ))
 register_profile(Profile(
     name="cpu",
-    description="a real CPU run: 10-25 minutes per variant on 2 cores, enough to compare variants",
-    input_scale=0.5, crop=(96, 96), width=0.5, batch_size=16, epochs=None, steps=1500,
-    lr=1e-3, lr_schedule="cosine", warmup_steps=50, checkpoint_every=250,
+    description="a real CPU run: about 20 minutes per variant on 2 cores",
+    input_scale=0.5, crop=(96, 96), width=0.5, batch_size=16, epochs=None, steps=6000,
+    lr=2e-3, lr_schedule="cosine", warmup_steps=50, checkpoint_every=500, amp="auto",
+    per_variant=(("cos-pvnet", (("model_options", (("wsl_rates", (1, 2, 4)),)),)),),
     source="ours (papers' augmentation and optimiser)",
 ))
 register_profile(Profile(
@@ -297,6 +329,30 @@ register_profile(Profile(
 
 #: Settings a strategy changes (before the user's overrides).
 _STRATEGY_SETTINGS: dict[str, dict[str, Any]] = {"full": {}, "vc-head": {"lr": 5e-3}}
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` runs bf16 natively (CUDA with bf16; a CPU with oneDNN's bf16 kernels)."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    if device.type == "cpu":
+        try:
+            return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        except (AttributeError, RuntimeError):  # pragma: no cover - builds without oneDNN
+            return False
+    return False
+
+
+def resolve_amp(amp: str, device: torch.device) -> bool:
+    """``True`` when training runs under bf16 autocast for the profile's ``amp`` on ``device``."""
+    return amp == "bf16" or (amp == "auto" and native_bf16(device))
+
+
+def loss_weights_for(profile: Profile, num_keypoints: int) -> dict[str, float]:
+    """``{"l_vec", "l_sem", "l_e"}`` for the profile's ``loss_scale`` and ``K = num_keypoints``."""
+    if profile.loss_scale == "sum":
+        return {"l_vec": 1.0, "l_sem": 1.0, "l_e": 1.0}
+    return {"l_vec": 1.0 / (2 * num_keypoints), "l_sem": 1.0, "l_e": 1.0 / num_keypoints}
 
 
 def learning_rate(profile: Profile, step: int, steps_per_epoch: int, total_steps: int) -> float:
@@ -673,8 +729,10 @@ def train(opts: TrainOptions) -> TrainResult:
     checkpoint_every = profile.checkpoint_every or (steps_per_epoch if profile.epochs is not None else 0)
     data_info = {"root": str(source.root.resolve()), "split": source.split,
                  "manifest_hash": manifest_hash(source.root), "images": len(dataset)}
-    model_config = {"num_keypoints": opts.num_keypoints, "width": profile.width, "num_classes": len(obj_ids)}
+    model_config = {"num_keypoints": opts.num_keypoints, "width": profile.width, "num_classes": len(obj_ids),
+                    **{k: list(v) if isinstance(v, tuple) else v for k, v in profile.model_options}}
     loss_options = _loss_options(opts.variant, spec)
+    loss_weights = loss_weights_for(profile, opts.num_keypoints)
     init_info = None
     if opts.init_from is not None:
         init_path = Path(opts.init_from).expanduser()
@@ -688,7 +746,7 @@ def train(opts: TrainOptions) -> TrainResult:
     run_config = {
         "variant": opts.variant, "objects": names, "object_ids": obj_ids, "model": model_config,
         "profile": profile.to_dict(), "input": spec.to_dict(), "seed": opts.seed, "strategy": opts.strategy,
-        "init_from": init_info, "backbone_weights": backbone, "loss": {"weights": {}, "options": loss_options},
+        "init_from": init_info, "backbone_weights": backbone, "loss": {"weights": loss_weights, "options": loss_options},
         "data": {k: data_info[k] for k in ("root", "split", "manifest_hash")}, "batch_size_used": batch_size,
     }
     run_config = json.loads(json.dumps(run_config))
@@ -760,7 +818,7 @@ def train(opts: TrainOptions) -> TrainResult:
             )
 
         state = _Loop(opts, profile, model, optimizer, dataset, device, batch_size, steps_per_epoch,
-                      total_steps, checkpoint_every, loss_options, trainable, log_path,
+                      total_steps, checkpoint_every, loss_options, loss_weights, trainable, log_path,
                       f"train {opts.variant} {'+'.join(names)} ({profile.name})")
         t_start = time.perf_counter()
 
@@ -811,6 +869,7 @@ def _write_description(out: Path, meta: CheckpointMeta, profile: Profile, log_pa
         "wall_time_s": round(meta.elapsed_s, 3),
         "device": str(device),
         "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+        "precision": "bf16 autocast" if resolve_amp(profile.amp, device) else "fp32",
         "checkpoint": CHECKPOINT_FILE,
         "log": LOG_FILE,
         "config_hash": meta.config_hash,
@@ -825,11 +884,14 @@ class _Loop:
     def __init__(self, opts: TrainOptions, profile: Profile, model: nn.Module, optimizer: torch.optim.Optimizer,
                  dataset: PoseDataset, device: torch.device, batch_size: int, steps_per_epoch: int,
                  total_steps: int, checkpoint_every: int, loss_options: Mapping[str, Any],
+                 loss_weights: Mapping[str, float],
                  trainable: Sequence[str] | None, log_path: Path, title: str) -> None:
         self.opts, self.profile, self.model, self.optimizer = opts, profile, model, optimizer
         self.dataset, self.device, self.batch_size = dataset, device, batch_size
         self.steps_per_epoch, self.total_steps, self.checkpoint_every = steps_per_epoch, total_steps, checkpoint_every
         self.loss_options, self.trainable, self.log_path, self.title = dict(loss_options), trainable, log_path, title
+        self.loss_weights = dict(loss_weights)
+        self.use_bf16 = resolve_amp(profile.amp, device)
         self.step = 0
 
     def _batches(self, start: int) -> Iterator[tuple[int, dict[str, Tensor]]]:
@@ -855,11 +917,10 @@ class _Loop:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         _set_train_mode(self.model, self.trainable)
-        amp = self.profile.amp == "bf16"
-        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=amp):
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.use_bf16):
             outputs = self.model(image)
         outputs = {k: v.float() for k, v in outputs.items()}
-        terms = total_loss(self.opts.variant, outputs, labels, **self.loss_options)
+        terms = total_loss(self.opts.variant, outputs, labels, self.loss_weights, **self.loss_options)
         loss = terms["total"]
         if not torch.isfinite(loss):
             raise PvbenchError(f"the loss is not finite at step {step + 1} ({float(loss)}); try a lower --lr")

@@ -88,14 +88,18 @@ Variant pixel filters (:data:`PIXEL_FILTERS`, by variant name)
   gives no value; the default 0.5 is where its label
   ``I_e = (2/pi) arctan(1/(u_d dis))`` (sec. III.C eq. 4-6) equals 0.5, i.e.
   ``u_d * dis = 1`` (``dis`` = 1 px at pvbench's ``u_d = 1``), see
-  :mod:`pvbench.pvnet.losses`.
+  :mod:`pvbench.pvnet.losses`. Where fewer than ``conf_keep_fraction``
+  (0.25) of a keypoint's pixels pass, the most confident quarter votes
+  instead (:func:`threshold_with_floor`): with a fixed threshold, a network
+  whose confidences are all low would find no keypoint at all.
 * ``cos-pvnet`` (CoS-PVNet paper): (a) pixel selection by the predicted pixel
   weight (sec. 3.2: the weight ``I_e`` estimates ``cos(v_hat, v)`` and "the
   pixels to be voted on are selected based on the predicted pixel-weight
   values"): pixel ``p`` votes for keypoint ``k`` iff
   ``conf[k, p] >= cos_weight_threshold`` (default 0.95, about 18 degrees; the
   paper gives no value: a vector predicted to be more than twice the inlier
-  angle (8.1 degrees at cos 0.99) off cannot help). (b) Distance-filtered
+  angle (8.1 degrees at cos 0.99) off cannot help), with the same floor of
+  ``conf_keep_fraction`` as ``pvnet-vc``. (b) Distance-filtered
   voting (sec. 3.3, last paragraph, which adopts ASPP-DF-PVNet: "when pixels
   are far from the key point assumption, the small angle between two
   directional vectors may cause significant voting bias"; sec. 3.6 step 7:
@@ -180,6 +184,11 @@ class VotingConfig:
         vc_conf_threshold: ``pvnet-vc``: minimum vector confidence (0.5).
         cos_weight_threshold: ``cos-pvnet``: minimum predicted pixel weight,
             an estimate of ``cos(v_hat, v)`` (0.95, about 18 degrees).
+        conf_keep_fraction: ``pvnet-vc`` / ``cos-pvnet``: the filter always
+            keeps at least this fraction of a keypoint's pixels, the most
+            confident ones (0.25), so that a network whose confidences are
+            all under the threshold is filtered, not silenced; 0 turns the
+            floor off (the threshold alone), 1 keeps every pixel.
         df_sigma_scale: ``cos-pvnet``: width of the distance filter's kernel in
             units of the mask's equivalent-disc radius ``sqrt(n / pi)`` (0.5).
         chunk_elements: scoring runs on chunks of hypotheses of at most this
@@ -199,6 +208,7 @@ class VotingConfig:
     cov_min_score_ratio: float = 0.5
     vc_conf_threshold: float = 0.5
     cos_weight_threshold: float = 0.95
+    conf_keep_fraction: float = 0.25
     df_sigma_scale: float = 0.5
     chunk_elements: int = 1 << 17
 
@@ -231,6 +241,10 @@ class VotingConfig:
             raise PvbenchError(f"voting config 'parallel_eps' must be >= 0, got {self.parallel_eps!r}")
         if not (math.isfinite(self.df_sigma_scale) and self.df_sigma_scale > 0):
             raise PvbenchError(f"voting config 'df_sigma_scale' must be positive, got {self.df_sigma_scale!r}")
+        if not (isinstance(self.conf_keep_fraction, (int, float)) and 0.0 <= self.conf_keep_fraction <= 1.0):
+            raise PvbenchError(
+                f"voting config 'conf_keep_fraction' must be in [0, 1], got {self.conf_keep_fraction!r}"
+            )
         for name in ("vc_conf_threshold", "cos_weight_threshold"):
             if not math.isfinite(getattr(self, name)):
                 raise PvbenchError(f"voting config '{name}' must be finite, got {getattr(self, name)!r}")
@@ -364,18 +378,38 @@ def _select_all(conf: Tensor | None, config: VotingConfig) -> Tensor | None:
     return None
 
 
+def threshold_with_floor(conf: Tensor, threshold: float, keep_fraction: float) -> Tensor:
+    """``conf (K, M) >= threshold``, lowered per keypoint so that at least
+    ``ceil(keep_fraction * M)`` pixels (the most confident) are kept.
+
+    The papers filter by "a set threshold" whose value they do not give; a
+    fixed threshold silences a keypoint whose predicted confidences all lie
+    below it (a weakly trained network), so the floor keeps the best fraction.
+    """
+    keep = conf >= threshold
+    m = conf.shape[1]
+    n_floor = min(m, math.ceil(keep_fraction * m)) if keep_fraction > 0 else 0
+    if n_floor == 0:
+        return keep
+    short = keep.sum(dim=1) < n_floor
+    if bool(short.any()):
+        kth = torch.topk(conf[short], n_floor, dim=1).values[:, -1:]
+        keep[short] = conf[short] >= kth
+    return keep
+
+
 @register_pixel_filter("pvnet-vc", needs_conf=True)
 def _select_confident(conf: Tensor | None, config: VotingConfig) -> Tensor | None:
-    """PVNet-VC (spherical-robot paper III.A): keep pixels with conf >= vc_conf_threshold."""
+    """PVNet-VC (spherical-robot paper III.A): keep pixels with conf >= vc_conf_threshold (with a floor)."""
     assert conf is not None
-    return conf >= config.vc_conf_threshold
+    return threshold_with_floor(conf, config.vc_conf_threshold, config.conf_keep_fraction)
 
 
 @register_pixel_filter("cos-pvnet", needs_conf=True, distance_filter=True)
 def _select_weighted(conf: Tensor | None, config: VotingConfig) -> Tensor | None:
-    """CoS-PVNet (3.2 selection, 3.3 distance filter): keep weight >= cos_weight_threshold."""
+    """CoS-PVNet (3.2 selection, 3.3 distance filter): keep weight >= cos_weight_threshold (with a floor)."""
     assert conf is not None
-    return conf >= config.cos_weight_threshold
+    return threshold_with_floor(conf, config.cos_weight_threshold, config.conf_keep_fraction)
 
 
 # --------------------------------------------------------------------------- helpers

@@ -26,7 +26,7 @@ rows; other drivers put samples elsewhere). So the engine
 
 Both are done by replacing two methods of pyrender's (pinned) ``Renderer`` on
 the instance (:func:`_configure_viewport`, :func:`_read_framebuffer`); the
-read-back linearises depth at covered pixels only, and a silhouette pass
+read-back linearises depth in the covered pixels' box only, and a silhouette pass
 (:meth:`Engine.render_mask`) skips linearising altogether.
 """
 
@@ -297,14 +297,21 @@ def _read_framebuffer(self, scene, flags):
 def _linear_depth(raw: np.ndarray, n: np.float32, f: np.float32) -> np.ndarray:
     """Window depth in [0, 1] (1 = nothing) -> metres (0 = nothing), float32.
 
-    The perspective formula is evaluated only at covered pixels (objects take a
-    few percent of an image), with the same float32 operations at each pixel
-    as the whole-image expression, so the values are the same.
+    The perspective formula is evaluated only in the bounding box of the
+    covered pixels (objects take a few percent of an image), with the same
+    float32 operations at each pixel as a whole-image expression, so the values
+    are the same.
     """
     fg = raw < np.float32(1.0)
     depth = np.zeros(raw.shape, np.float32)
-    ndc = raw[fg] * np.float32(2.0) - np.float32(1.0)
-    depth[fg] = (np.float32(2.0) * n * f) / (f + n - ndc * (f - n))
+    rows = np.flatnonzero(fg.any(axis=1))
+    if rows.size == 0:
+        return depth
+    cols = np.flatnonzero(fg.any(axis=0))
+    box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+    sub = raw[box]
+    ndc = sub * np.float32(2.0) - np.float32(1.0)
+    depth[box] = np.where(fg[box], (np.float32(2.0) * n * f) / (f + n - ndc * (f - n)), np.float32(0.0))
     return depth
 
 

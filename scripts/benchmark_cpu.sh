@@ -11,14 +11,14 @@ VENV=${VENV:-.venv}
 PV="$VENV/bin/pvbench"
 export PVBENCH_WORKSPACE=${PVBENCH_WORKSPACE:-workspace/cpu-benchmark}
 OBJECTS=${OBJECTS:-duck,cat}
-TRAIN_COUNT=${TRAIN_COUNT:-400}
+TRAIN_COUNT=${TRAIN_COUNT:-1600}
 TEST_COUNT=${TEST_COUNT:-60}
-VC_STEPS=${VC_STEPS:-600}
+VC_STEPS=${VC_STEPS:-1500}
 start=$(date +%s)
 for obj in ${OBJECTS//,/ }; do
   data="$PVBENCH_WORKSPACE/datasets/$obj-train"
   echo "== $(date -u +%T) render $TRAIN_COUNT training images of $obj (occlusion 0:0.6, all occluder kinds)"
-  "$PV" render --objects "$obj" --occlusion 0:0.6 --split train --count "$TRAIN_COUNT" --out "$data" --no-check
+  "$PV" render --objects "$obj" --occlusion 0:0.6 --split train --count "$TRAIN_COUNT" --out "$data" --workers 2 --no-check
   echo "== $(date -u +%T) train pvnet ($obj, cpu profile)"
   "$PV" train --variant pvnet --objects "$obj" --profile cpu --data "$data" --no-progress
   echo "== $(date -u +%T) train pvnet-vc ($obj): the first paper's strategy, from the trained pvnet, last layer only"

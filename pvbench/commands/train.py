@@ -61,7 +61,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--input-scale", type=float, help="image scale (0.25: 640x480 -> 160x120)")
     g.add_argument("--crop", type=_crop, help="training crop HxW at the input scale, multiples of 8")
     g.add_argument("--lr-schedule", choices=("step", "cosine", "constant"))
-    g.add_argument("--amp", choices=("none", "bf16"), help="bf16 autocast (none: fp32)")
+    g.add_argument("--amp", choices=("none", "bf16", "auto"),
+                   help="bf16 autocast; none: fp32; auto: bf16 where the device computes it natively")
     g.add_argument("--workers", type=int, help="data-loading processes (0: in the training process)")
     g.add_argument("--checkpoint-every", type=int, help="save every N steps (0: per epoch / at the end)")
     g.add_argument("--no-augment", action="store_true", help="no augmentation (centred crops)")

@@ -287,7 +287,8 @@ def test_confidence_threshold_is_per_keypoint(mask):
     conf = torch.ones(len(KP), H, W)
     conf[2, :, :64] = 0.0  # keypoint 2 loses the left half of the mask
     conf[5] = 0.0  # keypoint 5 loses every pixel
-    votes = vote_keypoints(mask, field.vertex, conf, VotingConfig(), gen(0), variant="pvnet-vc")
+    cfg = VotingConfig(conf_keep_fraction=0.0)  # the threshold alone, no floor
+    votes = vote_keypoints(mask, field.vertex, conf, cfg, gen(0), variant="pvnet-vc")
     assert int(votes.n_pixels_used[2]) == int(mask[:, 64:].sum())
     assert int(votes.n_pixels_used[0]) == int(mask.sum())
     assert not bool(votes.valid[5]) and "pvnet-vc" in votes.reasons[5]
@@ -346,3 +347,28 @@ def test_covariance_is_elongated_along_the_rays_of_a_far_keypoint():
     assert lam[0] >= 0 and lam[1] > 4 * lam[0]
     assert abs(vecs[0, 1]) > 0.9  # principal axis along x, the direction from the blob
     assert np.trace(cov[0]) > 10 * np.trace(cov[1])  # the far keypoint is the uncertain one
+
+
+@pytest.mark.parametrize("variant", ["pvnet-vc", "cos-pvnet"])
+def test_confidence_floor_keeps_the_most_confident_fraction(mask, variant):
+    """Every confidence under the threshold: the floor keeps the most confident quarter, not nothing."""
+    field = gt_vector_field(mask, KP)
+    n = int(mask.sum())
+    ramp = torch.rand(H, W, generator=gen(3)) * 0.4  # all below both thresholds
+    conf = ramp.expand(len(KP), H, W).contiguous()
+    votes = vote_keypoints(mask, field.vertex, conf, VotingConfig(), gen(0), variant=variant)
+    want = -(-n // 4)  # ceil(0.25 n)
+    assert (votes.n_pixels_used == want).all()
+    assert votes.valid.all() and kp_error(votes).max() < 1e-3
+    # the kept pixels are the most confident ones: the same count at the threshold just below the quarter
+    kth = torch.sort(ramp[mask], descending=True).values[want - 1].item()
+    cfg = VotingConfig(conf_keep_fraction=0.0, vc_conf_threshold=kth, cos_weight_threshold=kth)
+    alone = vote_keypoints(mask, field.vertex, conf, cfg, gen(0), variant=variant)
+    assert (alone.n_pixels_used == want).all()
+    off = vote_keypoints(mask, field.vertex, conf, VotingConfig(conf_keep_fraction=0.0), gen(0), variant=variant)
+    assert not off.valid.any()
+
+
+def test_confidence_floor_is_checked():
+    with pytest.raises(PvbenchError, match="conf_keep_fraction"):
+        VotingConfig(conf_keep_fraction=1.5)
