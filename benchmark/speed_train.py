@@ -79,21 +79,23 @@ def measure_train(variant: str, profile, device, steps: int, batch: int) -> dict
     from pvbench.pvnet.data import InputSpec, batch_vector_field
     from pvbench.pvnet.losses import total_loss
     from pvbench.pvnet.registry import create_model
-    from pvbench.pvnet.train import _loss_options
+    from pvbench.pvnet.train import _loss_options, loss_weights_for, resolve_amp
 
+    profile = profile.for_variant(variant)
     h, w = profile.crop
     torch.manual_seed(0)
-    model = create_model(variant, width=profile.width, num_keypoints=9).to(device).train()
+    model = create_model(variant, width=profile.width, num_keypoints=9, **dict(profile.model_options)).to(device).train()
     opt = torch.optim.Adam(model.parameters(), lr=profile.lr)
     image, mask, kps = _fake_batch(batch, h, w, 9, device)
     options = _loss_options(variant, InputSpec(profile.input_scale))
-    amp = profile.amp == "bf16"
+    weights = loss_weights_for(profile, 9)
+    amp = resolve_amp(profile.amp, device)
 
     def step() -> None:
         labels = {"mask": mask, "vertex": batch_vector_field(mask, kps, 1), "keypoints_2d": kps}
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
             out = model(image)
-        loss = total_loss(variant, {k: v.float() for k, v in out.items()}, labels, **options)["total"]
+        loss = total_loss(variant, {k: v.float() for k, v in out.items()}, labels, weights, **options)["total"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -108,6 +110,7 @@ def measure_train(variant: str, profile, device, steps: int, batch: int) -> dict
         times.append(time.perf_counter() - t)
     dt = sum(times)
     return {"variant": variant, "profile": profile.name, "crop": list(profile.crop), "width": profile.width,
+            "precision": "bf16" if amp else "fp32",
             "batch": batch, "profile_batch": profile.batch_size, "steps": steps,
             "images_per_s": batch * steps / dt, "images_per_s_best": batch / min(times), "s_per_step": dt / steps}
 
@@ -202,8 +205,8 @@ def run(args: argparse.Namespace) -> int:
     results: dict[str, Any] = {"machine": info, "train": [], "data": [], "forward": []}
 
     print("\ntraining throughput (random inputs; forward + loss + backward + Adam)")
-    print("| profile | variant | crop | width | batch | images/s (mean) | images/s (best step) |")
-    print("|---|---|---|---|---|---|---|")
+    print("| profile | variant | crop | width | batch | precision | images/s (mean) | images/s (best step) |")
+    print("|---|---|---|---|---|---|---|---|")
     for profile in profiles:
         for variant in variants:
             p = profile.for_variant(variant)
@@ -211,7 +214,7 @@ def run(args: argparse.Namespace) -> int:
             r = measure_train(variant, p, device, steps, batch)
             results["train"].append(r)
             note = "" if batch == p.batch_size else f" (of {p.batch_size})"
-            print(f"| {p.name} | {variant} | {p.crop[0]}x{p.crop[1]} | {p.width:g} | {batch}{note} | "
+            print(f"| {p.name} | {variant} | {p.crop[0]}x{p.crop[1]} | {p.width:g} | {batch}{note} | {r['precision']} | "
                   f"{r['images_per_s']:.1f} | {r['images_per_s_best']:.1f} |", flush=True)
 
     if not args.quick:  # the reference points: PVNet at 128x128, full and half width, batch 8
@@ -219,10 +222,10 @@ def run(args: argparse.Namespace) -> int:
 
         for width in (1.0, 0.5):
             ref = dataclasses.replace(get_profile("tiny"), name="reference", crop=(128, 128), width=width,
-                                      batch_size=8)
+                                      batch_size=8, amp="none", per_variant=())
             r = measure_train("pvnet", ref, device, steps, 8)
             results["train"].append(r)
-            print(f"| (reference) | pvnet | 128x128 | {width:g} | 8 | {r['images_per_s']:.1f} | "
+            print(f"| (reference) | pvnet | 128x128 | {width:g} | 8 | fp32 | {r['images_per_s']:.1f} | "
                   f"{r['images_per_s_best']:.1f} |", flush=True)
 
     if not args.no_data:

@@ -1,12 +1,11 @@
 """The CI profile: render, train every variant (tiny), evaluate, write the tables.
 
 Runs the CLI as a user would, in a fresh workspace. Floors, measured on this
-2-core machine after the `tiny` profile (8 unoccluded test images of duck):
-pvnet reached mean mask IoU 0.27 and keypoint error 38 px, pvnet-vc 0.085 and
-67 px; the floors below sit under those. cos-pvnet predicts no object pixel at
-evaluation (IoU 0.00, also after the `cpu` profile: docs/results.md), a known
-defect; its floor test is a strict xfail, so it fails the day cos-pvnet starts
-segmenting and the floor must then be set.
+2-core machine after the `tiny` profile (8 unoccluded test images of duck,
+`make test` on 2026-12-13): pvnet reached mean mask IoU 0.43 and keypoint
+error 41 px, pvnet-vc 0.48 and 42 px, cos-pvnet 0.078 and 56 px; the floors
+below sit at about half the IoU and 1.6x the error. (Before the channel-mean
+loss weights, cos-pvnet predicted no object pixel at all.)
 """
 
 from __future__ import annotations
@@ -22,7 +21,7 @@ from pvbench.benchmark.results import read_results
 
 VARIANTS = ("pvnet", "pvnet-vc", "cos-pvnet")
 #: variant -> (mean mask IoU above, mean keypoint error in px below), on `lm`
-FLOORS = {"pvnet": (0.15, 100.0), "pvnet-vc": (0.04, 120.0), "cos-pvnet": (0.02, 150.0)}
+FLOORS = {"pvnet": (0.2, 70.0), "pvnet-vc": (0.2, 70.0), "cos-pvnet": (0.03, 90.0)}
 
 
 def pv(ws: Path, *args: str, timeout: int = 900) -> str:
@@ -69,15 +68,7 @@ def test_oracle_is_perfect_on_unoccluded_data(workspace):
     assert oracle["add_pass"].all() and oracle["proj_pass"].all() and oracle["cm5deg_pass"].all()
 
 
-@pytest.mark.parametrize(
-    "variant",
-    [
-        "pvnet",
-        "pvnet-vc",
-        pytest.param("cos-pvnet", marks=pytest.mark.xfail(
-            strict=True, reason="known defect: cos-pvnet segments nothing at evaluation (docs/results.md)")),
-    ],
-)
+@pytest.mark.parametrize("variant", VARIANTS)
 def test_trained_variants_score_above_the_floor(workspace, variant):
     df = read_results(workspace / "results" / "results.csv")
     rows = df[(df["variant"] == variant) & (df["protocol"] == "lm")]

@@ -85,3 +85,28 @@ def test_bad_results_files(tmp_path):
     with pytest.raises(PvbenchError, match=r"results format \[99\] \(pvbench 9.9\)"):
         read_results(p)
     assert set(COLUMNS) <= set(df.columns)
+
+
+def test_diagnostics_table_medians_and_paired_test():
+    """Keypoint errors planted per method: medians, missing keypoints as inf, and the paired test's sign."""
+    from pvbench.benchmark.tables import _method_column, diagnostics_table
+
+    df = fake_results()
+    lmo = df["protocol"] == "lmo"
+    n = int((lmo & (df["variant"] == "pvnet")).sum())
+    ramp = np.linspace(10.0, 30.0, n)  # pvnet: median 20 px
+    df.loc[lmo & (df["variant"] == "pvnet"), "kp_err_px"] = ramp
+    df.loc[lmo & (df["variant"] == "pvnet-vc"), "kp_err_px"] = ramp - 4.0  # 4 px closer on every target
+    cos = lmo & (df["variant"] == "cos-pvnet")
+    df.loc[cos, "kp_err_px"] = np.where(np.arange(n) % 4 == 0, np.nan, ramp)  # a quarter without keypoints
+    df.loc[cos, "mask_iou"] = 0.25
+    table = diagnostics_table(_method_column(df), "lmo")
+    rows = {r[0]: r for r in table.rows}
+    assert rows["pvnet"][4].startswith("20.0 [")
+    assert rows["pvnet-vc"][4].startswith("16.0 [") and rows["pvnet-vc"][5] == f"-4.0 (n={n})"
+    assert float(rows["pvnet-vc"][6]) < 1e-6  # every pair 4 px closer
+    assert rows["cos-pvnet"][3].startswith("0.25 [0.25, 0.25]")
+    rec = {r["method"]: r for r in table.long}
+    assert rec["cos-pvnet"]["kp_median"] > 20.0  # the missing quarter counts as infinitely far
+    assert rec["cos-pvnet"]["kp_change_vs_pvnet"] == 0.0 or np.isnan(rec["cos-pvnet"]["kp_change_vs_pvnet"])
+    assert rows["oracle"][5] == "-" and rows["pvnet"][6] == "-"
