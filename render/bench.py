@@ -33,25 +33,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", default="egl", help="backend for the throughput runs (egl)")
     parser.add_argument("--json", type=Path, help="also write the results as JSON")
     parser.add_argument("--skip-memory", action="store_true")
+    parser.add_argument("--antialias", default="msaa", choices=["msaa", "edges", "none"],
+                        help="object scene's antialiasing (msaa, the render default)")
     parser.add_argument("--scene", default="object", choices=["object", "robot"], help="scene to time (object)")
     parser.add_argument("--env", default="land,surface,underwater",
                         help="robot scene environments to time, comma-separated (land,surface,underwater)")
 
 
-def bench_config(scene: str = "object", env: str = "land"):
+def bench_config(scene: str = "object", env: str = "land", antialias: str = "msaa"):
     from pvbench.occluders.occlusion import OcclusionSpec
     from pvbench.render.config import RenderConfig
 
     return RenderConfig(objects=("duck",), occlusion=OcclusionSpec(0.4, 0.4), occluders_per_target=(2, 2),
-                        scene=scene, env=env)
+                        scene=scene, env=env, antialias=antialias)
 
 
-def throughput(count: int, workers: int, backend: str, scene: str = "object", env: str = "land") -> dict:
+def throughput(count: int, workers: int, backend: str, scene: str = "object", env: str = "land",
+               antialias: str = "msaa") -> dict:
     from pvbench.render.generate import RenderJob, run
 
     stamps: list[float] = []
     with tempfile.TemporaryDirectory(prefix="pvbench-bench-") as tmp:
-        job = RenderJob(bench_config(scene, env), Path(tmp) / "ds", {"train": count}, workers, backend, progress=False,
+        job = RenderJob(bench_config(scene, env, antialias), Path(tmp) / "ds", {"train": count}, workers, backend, progress=False,
                         on_image=lambda: stamps.append(time.perf_counter()))
         t0 = time.perf_counter()
         run(job)
@@ -109,12 +112,13 @@ def run(args: argparse.Namespace) -> int:
         raise PvbenchError(f"--workers '{args.workers}': expected numbers like 1,2") from None
     if args.scene == "robot":
         return _run_robot(args, info, worker_counts)
-    result = {"renderer": info, "cpu_count": os.cpu_count(), "scene": "640x480, 1 target (duck), 2 occluders, occlusion 0.4",
+    result = {"renderer": info, "cpu_count": os.cpu_count(), "antialias": args.antialias,
+              "scene": "640x480, 1 target (duck), 2 occluders, occlusion 0.4",
               "throughput": [], "memory": []}
-    print(f"renderer: {info['backend']} ({info['gl_renderer']}), {os.cpu_count()} CPUs")
+    print(f"renderer: {info['backend']} ({info['gl_renderer']}), {os.cpu_count()} CPUs, antialias {args.antialias}")
     print(f"{'workers':>7} {'images':>6} {'seconds':>8} {'img/s':>7} {'steady img/s':>13} {'KB/img':>7}")
     for w in worker_counts:
-        r = throughput(args.count, w, info["backend"])
+        r = throughput(args.count, w, info["backend"], antialias=args.antialias)
         result["throughput"].append(r)
         print(f"{w:7d} {r['images']:6d} {r['seconds']:8.1f} {r['images_per_s']:7.1f} {r['steady_images_per_s']:13.1f} {r['bytes_per_image'] / 1024:7.0f}")
     if not args.skip_memory:

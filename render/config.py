@@ -42,6 +42,10 @@ class RenderConfig:
         env: the robot scene's environment: ``"land"``, ``"surface"`` or ``"underwater"``
             (ignored by the object scene).
         models: BOP models folder, or None for the bundled models.
+        antialias: ``"msaa"`` (4x multisampled colour pass, the default),
+            ``"edges"`` (one single-sample pass, depth-step pixels softened,
+            :mod:`pvbench.render.antialias`: faster, but see its caveat) or
+            ``"none"``.
     """
 
     objects: tuple[str, ...]
@@ -61,6 +65,7 @@ class RenderConfig:
     scene: str = "object"
     env: str = "land"
     models: str | None = None
+    antialias: str = "msaa"
     extra: dict = field(default_factory=dict)
 
     def identity(self) -> dict:

@@ -17,7 +17,9 @@ Per image (all draws from the image's own generator):
    ends up within ``CLEARANCE_PX`` of another target is it re-rendered and
    re-measured (perspective changes its shape slightly), otherwise the shifted
    silhouette stands for it; a patch is shifted the same way;
-4. one colour + depth pass of the whole scene over a background; a target's
+4. one colour + depth pass of the whole scene over a background (4x
+   multisampled colour by default, or edges antialiased from depth,
+   :mod:`pvbench.render.antialias`); a target's
    visible mask is where the scene's depth equals its own depth, minus the
    patches; the measured occlusion is ``1 - visible / full``.
 
@@ -44,6 +46,8 @@ from pvbench.geometry.rotations import random_view_rotation
 from pvbench.geometry.transforms import make_transform
 from pvbench.occluders.kinds import OCCLUDER_KINDS, Occluder3D, OccluderContext, Patch, primitive_meshes
 from pvbench.occluders.placement import choose_shift, max_cover, paste_region, pixels_to_hide, share_goals
+from pvbench.render.antialias import MODES as ANTIALIAS_MODES
+from pvbench.render.antialias import antialias_edges
 from pvbench.render.backgrounds import make_backgrounds, texture
 from pvbench.render.config import SPLITS, RenderConfig
 from pvbench.render.engine import Engine, Light
@@ -101,11 +105,13 @@ class ObjectScene:
     """Renders images of a :class:`RenderConfig` (one instance per process)."""
 
     def __init__(self, config: RenderConfig, models: ModelSet):
+        if config.antialias not in ANTIALIAS_MODES:
+            raise PvbenchError(f"antialias '{config.antialias}': expected one of {', '.join(ANTIALIAS_MODES)}")
         self.cfg = config
         self.models = models
         self.cam = config.camera
         self.target_ids = [models.id_of(n) for n in config.objects]
-        self.engine = Engine(self.cam)
+        self.engine = Engine(self.cam, antialias=config.antialias == "msaa")
         for obj_id in models.infos:
             self.engine.add_mesh(target_key(obj_id), models.mesh(obj_id))
         prim = {}
@@ -208,6 +214,8 @@ class ObjectScene:
         if patches:
             z_patch = 0.9 * min(float(t.depth[t.full].min()) for t in targets)
             depth_m[patch_mask] = z_patch
+        if self.cfg.antialias == "edges":
+            rgb = antialias_edges(rgb, depth_m)
         depth_raw = self._depth_raw(depth_m)
         for lab, full, vis, t in zip(out_targets, masks, visibs, targets):
             info = gt_info(full, vis, depth_raw, t.px_all)

@@ -45,6 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--env", default="land", choices=["land", "surface", "underwater"], help="robot scene environment (land)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset rendered with another config")
     p.add_argument("--preview", type=Path, metavar="PNG", help="also write a contact sheet of a few samples")
+    p.add_argument("--antialias", default="msaa", choices=["msaa", "edges", "none"],
+                   help="msaa: 4x multisampled colour (default); edges: one pass, depth-step pixels softened "
+                        "(faster; colour may differ by one level in rare pixels between runs); none")
     p.add_argument("--no-check", action="store_true", help="skip the dataset check at the end")
 
 
@@ -96,6 +99,7 @@ def build_config(args: argparse.Namespace):
         scene=args.scene,
         env=args.env if args.scene == "robot" else "land",
         models=str(args.models.resolve()) if args.models else None,
+        antialias=args.antialias,
     )
 
 
