@@ -33,8 +33,8 @@ time does not grow with the dataset, and bf16 autocast where the CPU computes
 it natively (``amp="auto"``: AVX512-BF16 / AMX, about 2x faster training than
 fp32 here; fp32 elsewhere). ``tiny`` is the CI run (seconds per variant).
 ``cpu`` is a real run, the same steps for every variant so they compare:
-about 80 images/s for ``pvnet`` (20 min) and 65 for ``cos-pvnet`` (25 min)
-on these 2 cores. With so few steps a short linear warm-up and a cosine decay
+about 67 images/s for ``pvnet`` (24 min) and 72 for ``cos-pvnet`` (22 min)
+on these 2 cores (docs/results.md). With so few steps a short linear warm-up and a cosine decay
 to 2% of the initial lr replace the papers' step schedule, which assumes
 100-200 epochs, and the initial lr is higher (2e-3; ``tiny`` 5e-3): at 1e-3
 the segmentation of a 1,500-step run stayed too weak to survive evaluation.
@@ -310,7 +310,7 @@ register_profile(Profile(
 ))
 register_profile(Profile(
     name="cpu",
-    description="a real CPU run: about 20 minutes per variant on 2 cores",
+    description="a real CPU run: 20-25 minutes per variant on 2 cores",
     input_scale=0.5, crop=(96, 96), width=0.5, batch_size=16, epochs=None, steps=6000,
     lr=2e-3, lr_schedule="cosine", warmup_steps=50, checkpoint_every=500, amp="auto",
     per_variant=(("cos-pvnet", (("model_options", (("wsl_rates", (1, 2, 4)),)),)),),
