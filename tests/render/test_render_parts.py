@@ -30,3 +30,27 @@ def test_png_settings_are_lossless(shape, dtype):
     if a.ndim == 3:
         back = back[..., ::-1]  # the file is BGR
     assert back.dtype == a.dtype and (back == a).all()
+
+
+def test_antialias_default_keeps_the_identity_of_older_folders():
+    """Folders written before --antialias existed were multisampled: the default must not change their hash."""
+    from pvbench.render.config import RenderConfig
+
+    assert "antialias" not in RenderConfig(objects=("duck",)).identity()
+    assert RenderConfig(objects=("duck",), antialias="edges").identity()["antialias"] == "edges"
+
+
+def test_edge_antialias_touches_only_depth_steps():
+    from pvbench.render.antialias import antialias_edges
+
+    rng = np.random.default_rng(1)
+    rgb = rng.integers(0, 255, (40, 50, 3), dtype=np.uint8)
+    depth = np.zeros((40, 50))
+    depth[10:30, 15:35] = 0.6
+    depth[15:25, 20:30] = 0.6 + 0.005  # a step under the 1 cm threshold: not an edge
+    out = antialias_edges(rgb, depth)
+    changed = (out != rgb).any(axis=2)
+    ring = np.zeros((40, 50), bool)
+    ring[9:31, 14:36] = True
+    ring[11:29, 16:34] = False  # the pixels next to the object's outline
+    assert changed.any() and not (changed & ~ring).any()
