@@ -192,19 +192,28 @@ def accuracy_table(df: pd.DataFrame, protocol: str, ref_dataset: str | None, met
     return Table(f"{protocol}-{key}", f"{protocol}: {label}, % of targets", header, rows, notes, long)
 
 
+_TARGET_KEYS = ["object", "scene_id", "im_id", "gt_id"]
+
+
+def _paired_with_pvnet(sub: pd.DataFrame, method: str, col: str) -> tuple[pd.Series, pd.Series]:
+    """``col`` of ``method`` and of ``pvnet`` on the targets both were scored on, indexed by target."""
+    base = sub[sub["method"] == "pvnet"].set_index(_TARGET_KEYS)[col]
+    other = sub[sub["method"] == method].set_index(_TARGET_KEYS)[col]
+    common = base.index.intersection(other.index)
+    return other.loc[common], base.loc[common]
+
+
 def paired_table(df: pd.DataFrame, protocol: str, metric: tuple[str, str, str]) -> Table | None:
     col, label, key = metric
     sub = df[df["protocol"] == protocol]
     if "pvnet" not in set(sub["method"]):
         return None
-    keys = ["object", "scene_id", "im_id", "gt_id"]
-    base = sub[sub["method"] == "pvnet"].set_index(keys)[col]
     rows, long = [], []
     for m in _methods(sub):
         if m in ("pvnet", "oracle"):
             continue
-        other = sub[sub["method"] == m].set_index(keys)[col]
-        common = base.index.intersection(other.index)
+        other, base = _paired_with_pvnet(sub, m, col)
+        common = other.index
         for obj in _objects(sub):
             idx = [i for i in common if i[0] == obj]
             if not idx:
@@ -244,9 +253,7 @@ def diagnostics_table(df: pd.DataFrame, protocol: str) -> Table:
     from scipy.stats import wilcoxon
 
     sub = df[df["protocol"] == protocol]
-    keys = ["object", "scene_id", "im_id", "gt_id"]
     methods = _methods(sub)
-    base = sub[sub["method"] == "pvnet"].set_index(keys)["kp_err_px"] if "pvnet" in methods else None
     header = ["method", "targets", "pose found %", "mean mask IoU", "median keypoint error (px)",
               "median change vs pvnet (px)", "Wilcoxon p"]
     rows, long = [], []
@@ -260,11 +267,10 @@ def diagnostics_table(df: pd.DataFrame, protocol: str) -> Table:
         rec = {"protocol": protocol, "method": m, "targets": len(s), "pose_found": 100 * float(s["pose_found"].mean()),
                "mask_iou": i_v, "mask_iou_lo": i_lo, "mask_iou_hi": i_hi, "kp_median": k_v, "kp_lo": k_lo, "kp_hi": k_hi,
                "kp_change_vs_pvnet": np.nan, "wilcoxon_p": np.nan}
-        if base is not None and m not in ("pvnet", "oracle"):
-            other = s.set_index(keys)["kp_err_px"]
-            common = base.index.intersection(other.index)
-            a = other.loc[common].fillna(np.inf).to_numpy(np.float64)
-            b = base.loc[common].fillna(np.inf).to_numpy(np.float64)
+        if "pvnet" in methods and m not in ("pvnet", "oracle"):
+            other, base = _paired_with_pvnet(sub, m, "kp_err_px")
+            a = other.fillna(np.inf).to_numpy(np.float64)
+            b = base.fillna(np.inf).to_numpy(np.float64)
             both = np.isfinite(a) & np.isfinite(b)
             d = a[both] - b[both]
             if len(d) and np.any(d != 0):

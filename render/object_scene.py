@@ -64,12 +64,8 @@ CLEARANCE_PX = 4
 def shift_mask(mask: np.ndarray, dx: int, dy: int) -> np.ndarray:
     """``mask`` moved by ``(dx, dy)`` pixels (x right, y down); what leaves the image is dropped."""
     out = np.zeros_like(mask)
-    H, W = mask.shape
-    if abs(dx) >= W or abs(dy) >= H:
-        return out
-    out[max(0, dy) : H + min(0, dy), max(0, dx) : W + min(0, dx)] = mask[
-        max(0, -dy) : H + min(0, -dy), max(0, -dx) : W + min(0, -dx)
-    ]
+    ri, ci, rp, cp = paste_region(mask, dx, dy, mask.shape)
+    out[ri, ci] = mask[rp, cp]
     return out
 
 
@@ -331,7 +327,7 @@ class ObjectScene:
             T[0, 3] += p.dx * T[2, 3] / cam.fx
             T[1, 3] += p.dy * T[2, 3] / cam.fy
             moved = shift_mask(sil, p.dx, p.dy)
-            if not (_grow(moved, CLEARANCE_PX) & others).any():
+            if not others.any() or not (_grow(moved, CLEARANCE_PX) & others).any():
                 # Far from every other target, the shifted silhouette stands in for a
                 # re-render: a shift parallel to the image plane moves the silhouette
                 # almost rigidly (by a pixel or two at its near and far ends), well
