@@ -113,3 +113,11 @@ def activate(backend: str) -> None:
         )
     os.environ["PYOPENGL_PLATFORM"] = backend
     os.environ["MUJOCO_GL"] = backend  # MuJoCo's renderer uses the same PyOpenGL platform
+    # Mesa's llvmpipe rasterises in helper threads (one per core) by default.
+    # pvbench's passes are small (a model's screen box) and each ends in a
+    # read-back that waits for them, so the hand-off costs more than the threads
+    # gain, and N render workers would each start N threads on N cores:
+    # rasterising in the calling thread is faster here (2 cores: 1 worker 80.8
+    # vs 86.1 ms per image). The images are the same bit for bit (tested). A
+    # user's own LP_NUM_THREADS wins; GPU drivers ignore it.
+    os.environ.setdefault("LP_NUM_THREADS", "0")

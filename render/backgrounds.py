@@ -57,13 +57,22 @@ def texture(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
         g = xs * np.cos(ang) + ys * np.sin(ang)
         g = (g - g.min()) / max(float(np.ptp(g)), 1e-6)
         t = 0.7 * g + 0.3 * value_noise(rng, width, height)
-    t = t.astype(np.float32)[..., None]
-    img = c0.astype(np.float32) + (c1 - c0).astype(np.float32) * t
-    grain = rng.standard_normal((height, width, 1), dtype=np.float32)  # sensor-like grain
+    # c0 + (c1 - c0) * t + grain, clipped, per channel on (H, W) planes (a
+    # trailing axis of 3 makes numpy's broadcasting loops several times slower;
+    # the float32 operations per pixel are the same, so are the bytes)
+    t = t.astype(np.float32)
+    c0f, df = c0.astype(np.float32), (c1 - c0).astype(np.float32)
+    grain = rng.standard_normal((height, width), dtype=np.float32)  # sensor-like grain
     grain *= np.float32(4.0)
-    img += grain
-    np.clip(img, 0, 255, out=img)
-    return img.astype(np.uint8)
+    img = np.empty((height, width, 3), np.uint8)
+    plane = np.empty((height, width), np.float32)
+    for c in range(3):
+        np.multiply(t, df[c], out=plane)
+        plane += c0f[c]
+        plane += grain
+        np.clip(plane, 0, 255, out=plane)
+        img[..., c] = plane  # truncates, as astype(np.uint8)
+    return img
 
 
 class ProceduralBackgrounds:

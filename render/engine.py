@@ -28,6 +28,15 @@ Both are done by replacing two methods of pyrender's (pinned) ``Renderer`` on
 the instance (:func:`_configure_viewport`, :func:`_read_framebuffer`); the
 read-back linearises depth in the covered pixels' box only, and a silhouette pass
 (:meth:`Engine.render_mask`) skips linearising altogether.
+
+Every framebuffer pass is also confined to the shown models' screen box (the
+projection of their posed 3D bounding boxes, plus a margin): a scissor
+rectangle limits the clear, the rasterisation, the multisample resolve and the
+read-back to it, and the rest of the returned image is empty. A model covers a
+few percent of a 640x480 image, so this saves most of the per-pixel work
+(clears, resolves and read-backs of full frames). A pixel inside the box gets
+exactly the value it gets in a full-frame pass (the scissor only discards
+fragments; tested bit for bit), so datasets do not change.
 """
 
 from __future__ import annotations
@@ -72,6 +81,7 @@ class Engine:
         self.renderer = pyrender.OffscreenRenderer(camera.width, camera.height)
         inner = self.renderer._renderer
         inner._pvbench_multisample = False
+        inner._pvbench_region = None  # (x0, y0, x1, y1) top-down, end exclusive; None: full frame
         inner._configure_forward_pass_viewport = _configure_viewport.__get__(inner)
         inner._read_main_framebuffer = _read_framebuffer.__get__(inner)
         self._inner = inner
@@ -88,6 +98,10 @@ class Engine:
         ]
         self._nodes: dict[str, object] = {}
         self._materials: dict[str, object] = {}
+        self._corners: dict[str, np.ndarray] = {}  # (8, 3) model-frame bounding box, metres
+        self._placed: dict[str, tuple[np.ndarray, float]] = {}  # key -> (T_m2c, scale)
+        #: Confine passes to the shown models' screen box (see the module notes).
+        self.scissor = True
         self.pixel_offset = self.calibrate()
         cam = self._cam_node.camera
         cam.cx, cam.cy = camera.cx + self.pixel_offset[0], camera.cy + self.pixel_offset[1]
@@ -157,6 +171,8 @@ class Engine:
         pm = pr.Mesh.from_trimesh(tm, material=material, smooth=False)
         pm.is_visible = False
         self._nodes[key] = self.scene.add(pm, pose=np.eye(4))
+        lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
+        self._corners[key] = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
 
     def has(self, key: str) -> bool:
         return key in self._nodes
@@ -172,6 +188,7 @@ class Engine:
         node = self._nodes[key]
         self.scene.set_pose(node, M)
         node.mesh.is_visible = True
+        self._placed[key] = (np.array(T_m2c, dtype=np.float64), float(scale))
 
     def hide_all(self) -> None:
         for node in self._nodes.values():
@@ -229,6 +246,41 @@ class Engine:
         wanted = set(keys)
         for key, node in self._nodes.items():
             node.mesh.is_visible = key in wanted
+        self._inner._pvbench_region = self.screen_box(wanted) if self.scissor else None
+
+    #: Pixels added around a screen box (multisample positions, rounding).
+    BOX_MARGIN = 2
+
+    def screen_box(self, keys) -> tuple[int, int, int, int] | None:
+        """``(x0, y0, x1, y1)`` (top-down rows, ends exclusive) holding every pixel ``keys`` can cover.
+
+        The projection of each posed 3D bounding box (a convex hull of the
+        projected corners when every corner lies in front of the camera),
+        widened by :attr:`BOX_MARGIN` and clipped to the image; None (the full
+        frame) when a corner is not in front of the near plane or a key was
+        never placed.
+        """
+        W, H = self.camera.width, self.camera.height
+        cam = self._cam_node.camera
+        big = 1 << 30
+        x0, y0, x1, y1 = big, big, -big, -big
+        for key in keys:
+            if key not in self._placed:
+                return None
+            T, scale = self._placed[key]
+            P = (scale * self._corners[key]) @ T[:3, :3].T + T[:3, 3]
+            z = P[:, 2]
+            if (z <= 2.0 * cam.znear).any():
+                return None
+            u = cam.fx * P[:, 0] / z + cam.cx
+            v = cam.fy * P[:, 1] / z + cam.cy
+            x0, x1 = min(x0, int(np.floor(u.min()))), max(x1, int(np.ceil(u.max())) + 1)
+            y0, y1 = min(y0, int(np.floor(v.min()))), max(y1, int(np.ceil(v.max())) + 1)
+        m = self.BOX_MARGIN
+        x0, y0, x1, y1 = max(0, x0 - m), max(0, y0 - m), min(W, x1 + m), min(H, y1 + m)
+        if x1 <= x0 or y1 <= y0:
+            return (0, 0, 0, 0)  # nothing in view
+        return (x0, y0, x1, y1)
 
     def close(self) -> None:
         """Release the GL context (idempotent; best effort at interpreter exit)."""
@@ -256,6 +308,13 @@ def _configure_viewport(self, flags) -> None:
     if fb is not None:
         GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, fb)
     GL.glViewport(0, 0, self.viewport_width, self.viewport_height)
+    box = self._pvbench_region if fb is not None else None  # OSMesa reads the full frame itself
+    if box is None:
+        GL.glDisable(GL.GL_SCISSOR_TEST)
+    else:
+        x0, y0, x1, y1 = box
+        GL.glEnable(GL.GL_SCISSOR_TEST)
+        GL.glScissor(x0, self.viewport_height - y1, x1 - x0, y1 - y0)  # GL rows count bottom-up
     GL.glEnable(GL.GL_DEPTH_TEST)
     GL.glDepthMask(GL.GL_TRUE)
     GL.glDepthFunc(GL.GL_LESS)
@@ -266,32 +325,51 @@ def _read_framebuffer(self, scene, flags):
     """Replaces ``Renderer._read_main_framebuffer``: ``depth`` or ``(color, depth)``.
 
     Single-sample passes are read directly; a multisampled (colour) pass is
-    resolved with a linear blit and returns ``(color, None)``.
+    resolved with a linear blit and returns ``(color, None)``. Only the pass's
+    screen box is resolved and read; the rest of each returned image is empty.
     """
     from OpenGL import GL
     from pyrender.constants import RenderFlags
 
     width, height = self._main_fb_dims[0], self._main_fb_dims[1]
     fmt, channels = (GL.GL_RGBA, 4) if flags & RenderFlags.RGBA else (GL.GL_RGB, 3)
+    x0, y0, x1, y1 = self._pvbench_region or (0, 0, width, height)
+    w, h = x1 - x0, y1 - y0
+    gy = height - y1  # the box's first GL row (bottom-up)
+    box = (slice(y0, y1), slice(x0, x1))
+    mask_only = getattr(self, "_pvbench_mask_only", False)
+
+    def read(kind, gl_type, dtype, ch):
+        if w == 0 or h == 0:
+            return np.zeros((0, 0) + ((ch,) if ch else ()), dtype)
+        buf = GL.glReadPixels(x0, gy, w, h, kind, gl_type)
+        a = np.frombuffer(buf, dtype=dtype).reshape((h, w, ch) if ch else (h, w))
+        return a[::-1]
+
+    def color_image():
+        out = np.zeros((height, width, channels), np.uint8)
+        out[box] = read(fmt, GL.GL_UNSIGNED_BYTE, np.uint8, channels)
+        return out
+
     if self._pvbench_multisample:
         GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb_ms)
         GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self._main_fb)
-        GL.glBlitFramebuffer(0, 0, width, height, 0, 0, width, height, GL.GL_COLOR_BUFFER_BIT, GL.GL_LINEAR)
+        if w and h:
+            GL.glBlitFramebuffer(x0, gy, x1, gy + h, x0, gy, x1, gy + h, GL.GL_COLOR_BUFFER_BIT, GL.GL_LINEAR)
         GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb)
-        cbuf = GL.glReadPixels(0, 0, width, height, fmt, GL.GL_UNSIGNED_BYTE)
-        return np.ascontiguousarray(np.frombuffer(cbuf, dtype=np.uint8).reshape(height, width, channels)[::-1]), None
+        return color_image(), None
     GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb)
-    buf = GL.glReadPixels(0, 0, width, height, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT)
-    raw = np.frombuffer(buf, dtype=np.float32).reshape(height, width)[::-1]
-    if getattr(self, "_pvbench_mask_only", False):
-        return raw < np.float32(1.0)
+    raw = read(GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT, np.float32, 0)
+    if mask_only:
+        mask = np.zeros((height, width), bool)
+        mask[box] = raw < np.float32(1.0)
+        return mask
     cam = scene.main_camera_node.camera
-    depth = _linear_depth(raw, np.float32(cam.znear), np.float32(cam.zfar))
+    depth = np.zeros((height, width), np.float32)
+    depth[box] = _linear_depth(raw, np.float32(cam.znear), np.float32(cam.zfar))
     if flags & RenderFlags.DEPTH_ONLY:
         return depth
-    cbuf = GL.glReadPixels(0, 0, width, height, fmt, GL.GL_UNSIGNED_BYTE)
-    color = np.frombuffer(cbuf, dtype=np.uint8).reshape(height, width, channels)[::-1]
-    return np.ascontiguousarray(color), depth
+    return color_image(), depth
 
 
 def _linear_depth(raw: np.ndarray, n: np.float32, f: np.float32) -> np.ndarray:

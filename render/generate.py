@@ -122,11 +122,7 @@ def _make_scene(config: RenderConfig, models_dir: str | None):
 
 def _init_worker(config: RenderConfig, models_dir: str | None, backend: str, out: str, workers: int = 1) -> None:
     global _SCENE, _OUT
-    if workers > 1:
-        # N workers with llvmpipe's default N rasteriser threads each contend for
-        # N cores; one thread per worker is faster on a CPU (GPU drivers ignore it).
-        os.environ.setdefault("LP_NUM_THREADS", "1")
-    backends.activate(backend)
+    backends.activate(backend)  # also sets llvmpipe's rasteriser threads (none: the worker's own)
     _SCENE = _make_scene(config, models_dir)
     _OUT = Path(out)
 

@@ -39,6 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--occluders-per-target", default="1:2", help="occluders per occluded target, N or MIN:MAX (1:2)")
     p.add_argument("--distance", default="0.5:1.0", help="target distance range in metres (0.5:1.0)")
     p.add_argument("--views", default="upper", choices=["upper", "sphere"], help="view directions: the upper hemisphere or the whole sphere")
+    p.add_argument("--inplane", type=float, default=None, metavar="DEG",
+                   help="in-plane camera rotation drawn from +-DEG degrees (default: the config's, 180)")
     p.add_argument("--backgrounds", type=Path, help="folder of background images (default: procedural textures)")
     p.add_argument("--models", type=Path, help="BOP models folder (default: the bundled stand-ins)")
     p.add_argument("--scene", default="object", choices=["object", "robot"], help="scene kind (object)")
@@ -82,6 +84,11 @@ def build_config(args: argparse.Namespace):
     distance = _range(args.distance, "distance")
     if distance[0] <= 0.05:
         raise PvbenchError(f"--distance '{args.distance}': targets must be more than 0.05 m away")
+    inplane = {}
+    if args.inplane is not None:
+        if not 0 <= args.inplane <= 180:
+            raise PvbenchError(f"--inplane {args.inplane:g}: expected degrees in [0, 180]")
+        inplane["max_inplane_deg"] = float(args.inplane)
     n_occ = _range(args.occluders_per_target, "occluders-per-target", int)
     if n_occ[0] < 1:
         raise PvbenchError("--occluders-per-target: at least 1")
@@ -100,6 +107,7 @@ def build_config(args: argparse.Namespace):
         env=args.env if args.scene == "robot" else "land",
         models=str(args.models.resolve()) if args.models else None,
         antialias=args.antialias,
+        **inplane,
     )
 
 

@@ -26,10 +26,13 @@ RGB_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 #: PNG encoder settings per kind of image, chosen by timing on rendered data
 #: (zlib level 1 throughout). Photographs and noisy renders: the "sub" row
-#: filter (~10% faster than libpng's adaptive choice, files within 3%).
+#: filter and Huffman coding only (no match search: the sensor grain of a
+#: render leaves little to match): 8.2 vs 11.3 ms per 640x480 render for
+#: libpng's default, files 20% larger (534 vs 443 KB).
 #: Depth maps and masks (mostly flat): no filter and run-length matching,
 #: about twice as fast as the default and smaller.
-PNG_PHOTO = (cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB)
+PNG_PHOTO = (cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
+             cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY)
 PNG_FLAT = (cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,
             cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE)
 

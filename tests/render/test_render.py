@@ -159,6 +159,8 @@ def test_different_config_is_refused_unless_overwrite(reference, tmp_path, capsy
         (["--size", "640"], "WIDTHxHEIGHT"),
         (["--count", "0"], "--count must be >= 1"),
         (["--occluders", "smoke"], "unknown kind smoke; known kinds: objects, primitives, patches"),
+        (["--inplane", "200"], "--inplane 200: expected degrees in [0, 180]"),
+        (["--inplane", "-5"], "--inplane -5: expected degrees in [0, 180]"),
     ],
 )
 def test_bad_input_is_one_clear_line(tmp_path, extra, message):
