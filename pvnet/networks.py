@@ -171,6 +171,15 @@ class VotingNet(nn.Module):
         self.head = nn.Conv2d(self.decoder.out_channels, sum(self.split_sizes), 1)
         if config.backbone_weights is not None:
             load_backbone_weights(self.encoder, config.backbone_weights)
+        if self.channels_last:
+            self.to(memory_format=torch.channels_last)
+
+    #: Compute in the channels-last (NHWC) layout: oneDNN's CPU convolutions are
+    #: much faster in it (2 cores, bf16 autocast: forward at 480x640 176 vs
+    #: 334 ms; cpu-profile training +17% pvnet, +27% cos-pvnet) and GPUs' tensor
+    #: cores prefer it. Inputs are converted on entry; outputs are returned in
+    #: the usual contiguous NCHW layout.
+    channels_last = True
 
     @property
     def conf_range(self) -> tuple[float, float] | None:
@@ -209,9 +218,11 @@ class VotingNet(nn.Module):
         confidence head, ``conf`` ``(B, KC, H, W)``.
         """
         self._check_input(image)
+        if self.channels_last:
+            image = image.contiguous(memory_format=torch.channels_last)
         f = self.encoder(image)
         y = self.decoder(self.bottleneck(f.out), f.s8, f.s4, f.s2, image)
-        return self._split(self.head(self.refine(y)))
+        return self._split(self.head(self.refine(y)).contiguous())
 
 
 @register_variant("pvnet")

@@ -14,7 +14,7 @@ can be overridden, e.g. ``--epochs``, ``--steps``, ``--batch-size``, ``--lr``,
 profile   scale   crop    width batch length                  lr (Adam)      schedule
 ========= ======= ======= ===== ===== ======================= ============== ============
 ``tiny``  0.25    64x64   0.25  8     200 steps               5e-3           warm-up 10, cosine
-``cpu``   0.5     96x96   0.5   16    6000 steps              2e-3           warm-up 50, cosine
+``cpu``   0.5     96x96   0.5   16    7500 steps              2e-3           warm-up 50, cosine
 ``paper`` 1.0     480x640 1.0   32/20 200/100 epochs          1e-3           x0.5 / 20 epochs
 ========= ======= ======= ===== ===== ======================= ============== ============
 
@@ -184,6 +184,14 @@ class Profile:
             over their channels as PVNet's reference implementation computes
             its vector loss (the papers write the sums and give no
             coefficients); ``"sum"``: every lambda 1.
+        e_rampup: fraction of the run over which the confidence / pixel-weight
+            term's weight ``lambda_e`` rises linearly from 0 (0: none). Its
+            label is built from the predicted vectors (``cos(v_hat, v)``, or
+            pvnet-vc's distance score), which are noise until the vectors are
+            learned: fitting that noise from the first step competes with the
+            segmentation in a short run (``tiny``, 200 steps: cos-pvnet's mean
+            mask IoU on ``lm`` 0.00 with the full weight from the start, 0.40
+            without the term).
         model_options: ``((name, value), ...)`` extra ``create_model`` options
             (stored in the checkpoint's model config), e.g. CoS-PVNet's
             ``wsl_rates`` for crops smaller than the paper's images.
@@ -213,6 +221,7 @@ class Profile:
     per_variant: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
     model_options: tuple[tuple[str, Any], ...] = ()
     loss_scale: str = "channel-mean"
+    e_rampup: float = 0.0
     source: str = ""
 
     def __post_init__(self) -> None:
@@ -238,6 +247,8 @@ class Profile:
             raise PvbenchError(f"profile '{self.name}': loss_scale must be one of {', '.join(_LOSS_SCALES)}")
         if self.amp not in _AMP:
             raise PvbenchError(f"profile '{self.name}': amp must be one of {', '.join(_AMP)}, got {self.amp!r}")
+        if not 0.0 <= self.e_rampup <= 1.0:
+            raise PvbenchError(f"profile '{self.name}': e_rampup must be a fraction in [0, 1], got {self.e_rampup!r}")
         if self.num_workers < 0 or self.warmup_steps < 0 or self.checkpoint_every < 0:
             raise PvbenchError(f"profile '{self.name}': workers, warm-up and checkpoint interval must be >= 0")
         InputSpec(self.input_scale)  # validates the scale
@@ -304,14 +315,14 @@ register_profile(Profile(
     name="tiny",
     description="CI smoke run: lowers the loss well below its start in under a minute per variant on 2 CPU cores",
     input_scale=0.25, crop=(64, 64), width=0.25, batch_size=8, epochs=None, steps=200,
-    lr=5e-3, lr_schedule="cosine", warmup_steps=10, amp="auto",
+    lr=5e-3, lr_schedule="cosine", warmup_steps=10, amp="auto", e_rampup=1.0,
     per_variant=(("cos-pvnet", (("model_options", (("wsl_rates", (1, 2, 3)),)),)),),
     source="ours (papers' augmentation)",
 ))
 register_profile(Profile(
     name="cpu",
-    description="a real CPU run: 20-25 minutes per variant on 2 cores",
-    input_scale=0.5, crop=(96, 96), width=0.5, batch_size=16, epochs=None, steps=6000,
+    description="a real CPU run: 18-27 minutes per variant on 2 cores",
+    input_scale=0.5, crop=(96, 96), width=0.5, batch_size=16, epochs=None, steps=7500,
     lr=2e-3, lr_schedule="cosine", warmup_steps=50, checkpoint_every=500, amp="auto",
     per_variant=(("cos-pvnet", (("model_options", (("wsl_rates", (1, 2, 4)),)),)),),
     source="ours (papers' augmentation and optimiser)",
@@ -353,6 +364,15 @@ def loss_weights_for(profile: Profile, num_keypoints: int) -> dict[str, float]:
     if profile.loss_scale == "sum":
         return {"l_vec": 1.0, "l_sem": 1.0, "l_e": 1.0}
     return {"l_vec": 1.0 / (2 * num_keypoints), "l_sem": 1.0, "l_e": 1.0 / num_keypoints}
+
+
+def e_weight_at(weights: Mapping[str, float], profile: Profile, step: int, total_steps: int) -> dict[str, float]:
+    """``weights`` with ``l_e`` scaled by the profile's ramp at optimiser step ``step`` (0-based)."""
+    out = dict(weights)
+    ramp = profile.e_rampup * total_steps
+    if ramp > 0 and step < ramp:
+        out["l_e"] = out["l_e"] * step / ramp
+    return out
 
 
 def learning_rate(profile: Profile, step: int, steps_per_epoch: int, total_steps: int) -> float:
@@ -920,7 +940,8 @@ class _Loop:
         with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.use_bf16):
             outputs = self.model(image)
         outputs = {k: v.float() for k, v in outputs.items()}
-        terms = total_loss(self.opts.variant, outputs, labels, self.loss_weights, **self.loss_options)
+        terms = total_loss(self.opts.variant, outputs, labels, e_weight_at(self.loss_weights, self.profile, step, self.total_steps),
+                           **self.loss_options)
         loss = terms["total"]
         if not torch.isfinite(loss):
             raise PvbenchError(f"the loss is not finite at step {step + 1} ({float(loss)}); try a lower --lr")

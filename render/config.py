@@ -32,7 +32,13 @@ class RenderConfig:
         camera: intrinsics and image size.
         distance: (min, max) target distance t_z, metres.
         views: ``"upper"`` (the model's upper hemisphere, as LINEMOD) or ``"sphere"``.
-        max_inplane_deg: in-plane rotation drawn from +- this.
+        max_inplane_deg: in-plane rotation (about the viewing ray) drawn from
+            +- this. 45 by default, LINEMOD-like: its hand-held camera stays
+            roughly upright (SSD-6D, for one, samples LINEMOD's in-plane
+            rotations within +-45 degrees). The full +-180 makes the vector
+            field much harder to learn: a 3,000-step ``cpu`` pvnet on duck
+            reached a median keypoint error of 22.4 px at +-180 and 12.4 px at
+            +-45 (docs/results.md).
         lights: (min, max) directional lights.
         backgrounds: folder of background images, or None for procedural ones.
         depth_scale: millimetres per depth unit in the PNG.
@@ -56,7 +62,7 @@ class RenderConfig:
     camera: Camera = LINEMOD_CAMERA
     distance: tuple[float, float] = (0.5, 1.0)
     views: str = "upper"
-    max_inplane_deg: float = 180.0
+    max_inplane_deg: float = 45.0
     lights: tuple[int, int] = (1, 3)
     backgrounds: str | None = None
     depth_scale: float = 0.1

@@ -2,10 +2,12 @@
 
 Runs the CLI as a user would, in a fresh workspace. Floors, measured on this
 2-core machine after the `tiny` profile (8 unoccluded test images of duck,
-`make test` on 2026-12-13): pvnet reached mean mask IoU 0.43 and keypoint
-error 41 px, pvnet-vc 0.48 and 42 px, cos-pvnet 0.078 and 56 px; the floors
-below sit at about half the IoU and 1.6x the error. (Before the channel-mean
-loss weights, cos-pvnet predicted no object pixel at all.)
+in-plane rotations within +-45 degrees, 2026-12-13, session 3): pvnet reached
+mean mask IoU 0.60 and keypoint error 41 px, pvnet-vc 0.36 and 40 px,
+cos-pvnet 0.21 and 81 px. The floors sit at about half the IoU and 1.5-1.7x
+the error. cos-pvnet's depends on the profile's ramp of the pixel-weight loss
+(``e_rampup``): with its full weight from the first step it predicted no
+object pixel at all after 200 steps.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from pvbench.benchmark.results import read_results
 
 VARIANTS = ("pvnet", "pvnet-vc", "cos-pvnet")
 #: variant -> (mean mask IoU above, mean keypoint error in px below), on `lm`
-FLOORS = {"pvnet": (0.2, 70.0), "pvnet-vc": (0.2, 70.0), "cos-pvnet": (0.03, 90.0)}
+FLOORS = {"pvnet": (0.3, 70.0), "pvnet-vc": (0.18, 70.0), "cos-pvnet": (0.1, 130.0)}
 
 
 def pv(ws: Path, *args: str, timeout: int = 900) -> str:

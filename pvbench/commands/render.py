@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--distance", default="0.5:1.0", help="target distance range in metres (0.5:1.0)")
     p.add_argument("--views", default="upper", choices=["upper", "sphere"], help="view directions: the upper hemisphere or the whole sphere")
     p.add_argument("--inplane", type=float, default=None, metavar="DEG",
-                   help="in-plane camera rotation drawn from +-DEG degrees (default: the config's, 180)")
+                   help="in-plane rotation drawn from +-DEG degrees (45, LINEMOD-like; 180: any)")
     p.add_argument("--backgrounds", type=Path, help="folder of background images (default: procedural textures)")
     p.add_argument("--models", type=Path, help="BOP models folder (default: the bundled stand-ins)")
     p.add_argument("--scene", default="object", choices=["object", "robot"], help="scene kind (object)")
