@@ -217,3 +217,21 @@ def test_weights_for_other_width_name_the_mismatch(tmp_path: Path) -> None:
     torch.save(_torchvision_style_state_dict(), path)
     with pytest.raises(PvbenchError, match="shape mismatch.*conv1.weight"):
         load_backbone_weights(ResNet18Encoder(width=0.25), path)
+
+
+@pytest.mark.parametrize("name", list_variants())
+def test_channels_last_layout_gives_the_nchw_outputs(name: str) -> None:
+    """The channels-last computation is a layout choice: same outputs (to float tolerance), NCHW strides."""
+    torch.manual_seed(3)
+    net = create_model(name, width=0.25).eval()
+    assert net.head.weight.is_contiguous(memory_format=torch.channels_last)
+    ref = create_model(name, width=0.25).eval()
+    ref.channels_last = False
+    ref.load_state_dict(net.state_dict())
+    ref.to(memory_format=torch.contiguous_format)
+    x = torch.randn(2, 3, 64, 48)
+    with torch.no_grad():
+        a, b = net(x), ref(x)
+    for k in a:
+        assert a[k].stride() == b[k].stride()  # channel slices of an NCHW tensor, as without it
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-4)

@@ -376,3 +376,20 @@ def test_cli_default_data_is_the_rendered_dataset(tmp_path: Path, monkeypatch) -
     (ws / "datasets" / "duck-occ0.0").mkdir()
     with pytest.raises(PvbenchError, match="several datasets for duck .*choose one with --data"):
         default_data(ws, ("duck",))
+
+
+def test_e_rampup_scales_the_confidence_weight() -> None:
+    from pvbench.pvnet.train import e_weight_at
+
+    w = {"l_vec": 0.5, "l_sem": 1.0, "l_e": 0.2}
+    tiny = get_profile("tiny")
+    assert tiny.e_rampup == 1.0 and get_profile("cpu").e_rampup == 0.0 and get_profile("paper").e_rampup == 0.0
+    ramp = tiny.with_overrides(e_rampup=0.5)
+    assert e_weight_at(w, ramp, 0, 100)["l_e"] == 0.0
+    assert e_weight_at(w, ramp, 25, 100) == {"l_vec": 0.5, "l_sem": 1.0, "l_e": pytest.approx(0.1)}
+    assert e_weight_at(w, ramp, 50, 100)["l_e"] == pytest.approx(0.2)
+    assert e_weight_at(w, ramp, 99, 100)["l_e"] == pytest.approx(0.2)
+    assert e_weight_at(w, get_profile("cpu"), 0, 100) == w
+    assert w["l_e"] == 0.2  # not modified in place
+    with pytest.raises(PvbenchError, match="e_rampup must be a fraction in"):
+        tiny.with_overrides(e_rampup=1.5)
