@@ -80,6 +80,14 @@ def _differences(old: dict, new: dict) -> str:
     return "; ".join(diffs[:4]) + (" ..." if len(diffs) > 4 else "")
 
 
+class ConfigMismatch(PvbenchError):
+    """An existing dataset folder was rendered with other settings (``differences`` lists them)."""
+
+    def __init__(self, message: str, differences: str):
+        super().__init__(message)
+        self.differences = differences
+
+
 def prepare_folder(out: Path, identity: dict, overwrite: bool) -> bool:
     """Make ``out`` ready; returns True when it continues an existing dataset."""
     if out.exists() and not out.is_dir():
@@ -98,9 +106,11 @@ def prepare_folder(out: Path, identity: dict, overwrite: bool) -> bool:
         _check_writable(out)
         return True
     if not overwrite:
-        raise PvbenchError(
-            f"--out {out} holds a dataset rendered with a different config ({_differences(manifest['config'], identity)}); "
-            "use --overwrite to replace it, or choose another --out"
+        diffs = _differences(manifest["config"], identity)
+        raise ConfigMismatch(
+            f"--out {out} holds a dataset rendered with a different config ({diffs}); "
+            "use --overwrite to replace it, or choose another --out",
+            diffs,
         )
     for p in entries:  # a pvbench dataset: its own files only
         shutil.rmtree(p) if p.is_dir() else p.unlink()

@@ -133,3 +133,23 @@ def test_predict_writes_json_and_overlays(workspace, tmp_path):
     assert len(obj["keypoints_2d"]) == 9 and len(obj["keypoint_covariances_px2"]) == 9
     assert obj["pose_found"] == (obj["R"] is not None) and (obj["pose_found"] or obj["reason"])
     assert (tmp_path / f"{image.stem}_overlay.png").stat().st_size > 1000
+
+
+def test_evaluate_refuses_a_test_set_of_older_settings_until_rerender(workspace, tmp_path):
+    import json
+    import shutil
+
+    ws = tmp_path / "old"
+    shutil.copytree(workspace / "models" / "pvnet-duck-tiny", ws / "models" / "pvnet-duck-tiny")
+    old = ws / "protocols" / "lm" / "duck"
+    pv(ws, "render", "--objects", "duck", "--occlusion", "0", "--one-per-image", "--seed", "1009", "--split", "test",
+       "--count", "2", "--inplane", "180", "--out", str(old), "--no-check")
+    args = ("evaluate", "--protocols", "lm", "--objects", "duck", "--variants", "pvnet", "--count", "2", "--overlays", "0")
+    env = dict(os.environ, PVBENCH_WORKSPACE=str(ws))
+    proc = subprocess.run([sys.executable, "-m", "pvbench.cli", *args], capture_output=True, text=True, env=env)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "protocol 'lm': the test set of duck" in proc.stderr and "max_inplane_deg: 180.0 -> 45.0" in proc.stderr
+    assert "--rerender" in proc.stderr
+    assert json.loads((old / "pvbench_manifest.json").read_text())["config"]["max_inplane_deg"] == 180.0  # untouched
+    pv(ws, *args, "--rerender")
+    assert json.loads((old / "pvbench_manifest.json").read_text())["config"]["max_inplane_deg"] == 45.0

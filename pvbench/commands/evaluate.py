@@ -28,12 +28,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overlays", type=int, default=4, help="qualitative overlays to save per method and protocol (4)")
     parser.add_argument("--workers", type=int, default=1, help="rendering processes for missing test sets")
     parser.add_argument("--backend", default="auto", help="rendering backend for missing test sets")
+    parser.add_argument("--rerender", action="store_true",
+                        help="render again protocol test sets made with other settings (an older pvbench)")
 
 
 def _render_protocol_set(protocol, obj_name: str, obj_id: int, count: int, ws: Path, args) -> Path:
     from pvbench.occluders.occlusion import parse_occlusion
     from pvbench.render.config import RenderConfig
-    from pvbench.render.generate import RenderJob
+    from pvbench.errors import PvbenchError
+    from pvbench.render.generate import ConfigMismatch, RenderJob
     from pvbench.render.generate import run as run_render
 
     kw = dict(protocol.render_kwargs(obj_name, obj_id))
@@ -42,7 +45,15 @@ def _render_protocol_set(protocol, obj_name: str, obj_id: int, count: int, ws: P
         if key in kw:
             kw[key] = tuple(kw[key])
     out = protocol.dataset_dir(ws, obj_name)
-    run_render(RenderJob(RenderConfig(**kw), out, {"test": count}, args.workers, args.backend))
+    try:
+        run_render(RenderJob(RenderConfig(**kw), out, {"test": count}, args.workers, args.backend,
+                             overwrite=getattr(args, "rerender", False)))
+    except ConfigMismatch as exc:
+        raise PvbenchError(
+            f"protocol '{protocol.name}': the test set of {obj_name} in {out} was rendered with other settings "
+            f"({exc.differences}), by an older pvbench or another backend; pass --rerender to render it again "
+            "(results scored on the old set are not comparable with new ones)"
+        ) from None
     return out
 
 
