@@ -48,6 +48,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pvbench.geometry.bbox import bbox_corners
 from pvbench.geometry.camera import Camera, opencv_to_opengl_pose
 from pvbench.mesh import Mesh
 from pvbench.render.calibration import sampling_offset
@@ -171,8 +172,7 @@ class Engine:
         pm = pr.Mesh.from_trimesh(tm, material=material, smooth=False)
         pm.is_visible = False
         self._nodes[key] = self.scene.add(pm, pose=np.eye(4))
-        lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
-        self._corners[key] = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        self._corners[key] = bbox_corners(mesh.vertices)
 
     def has(self, key: str) -> bool:
         return key in self._nodes

@@ -130,7 +130,7 @@ def _make_scene(config: RenderConfig, models_dir: str | None):
     return make_scene(config, open_models(models_dir))
 
 
-def _init_worker(config: RenderConfig, models_dir: str | None, backend: str, out: str, workers: int = 1) -> None:
+def _init_worker(config: RenderConfig, models_dir: str | None, backend: str, out: str) -> None:
     global _SCENE, _OUT
     backends.activate(backend)  # also sets llvmpipe's rasteriser threads (none: the worker's own)
     _SCENE = _make_scene(config, models_dir)
@@ -244,7 +244,7 @@ def _render_split(job: RenderJob, cfg: RenderConfig, backend: str, split: str, p
                 per_worker = max(1, backends.OSMESA_RENDERS_PER_WORKER // CHUNK)
             ctx = mp.get_context("spawn")
             with ctx.Pool(
-                job.workers, initializer=_init_worker, initargs=(cfg, cfg.models, backend, str(job.out), job.workers),
+                job.workers, initializer=_init_worker, initargs=(cfg, cfg.models, backend, str(job.out)),
                 maxtasksperchild=per_worker,
             ) as pool:
                 for _, labels in pool.imap_unordered(_render_chunk, tasks):

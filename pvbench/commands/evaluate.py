@@ -47,7 +47,7 @@ def _render_protocol_set(protocol, obj_name: str, obj_id: int, count: int, ws: P
     out = protocol.dataset_dir(ws, obj_name)
     try:
         run_render(RenderJob(RenderConfig(**kw), out, {"test": count}, args.workers, args.backend,
-                             overwrite=getattr(args, "rerender", False)))
+                             overwrite=args.rerender))
     except ConfigMismatch as exc:
         raise PvbenchError(
             f"protocol '{protocol.name}': the test set of {obj_name} in {out} was rendered with other settings "
