@@ -1,6 +1,7 @@
 # pvbench: `make demo` and `make test` do all the set-up on a fresh machine.
 VENV ?= .venv
 STAMP := $(VENV)/.installed
+TEST_STAMP := $(VENV)/.installed-test
 export PYOPENGL_PLATFORM ?= egl
 
 .PHONY: setup demo test clean models
@@ -8,14 +9,18 @@ export PYOPENGL_PLATFORM ?= egl
 $(STAMP): pyproject.toml scripts/setup.sh
 	VENV=$(VENV) bash scripts/setup.sh
 
+$(TEST_STAMP): $(STAMP)
+	VENV=$(VENV) EXTRAS=all bash scripts/setup.sh
+	touch $(TEST_STAMP)
+
 setup: $(STAMP)
 
-## make demo: install, then run pvbench's main job on a small profile
+## make demo: install the core, then run pvbench's main job on a small profile
 demo: $(STAMP)
 	VENV=$(VENV) bash scripts/demo.sh
 
-## make test: install, then run the whole test suite
-test: $(STAMP)
+## make test: install the core and every extra, then run the whole test suite
+test: $(TEST_STAMP)
 	$(VENV)/bin/python -m pytest -q
 
 ## regenerate the bundled models (byte-identical)

@@ -108,6 +108,7 @@ from pvbench import __version__
 from pvbench.dataset.manifest import config_hash, manifest_hash
 from pvbench.dataset.reader import BopDataset, list_splits
 from pvbench.errors import PvbenchError
+from pvbench.progress import Progress
 
 from .checkpoint import (
     CHECKPOINT_FILE,
@@ -417,8 +418,8 @@ class TrainOptions:
         num_keypoints: K including the centre.
         num_workers, checkpoint_every: override the profile's.
         augment: False disables augmentation.
-        progress: show a progress bar (None: when stderr is a terminal; else
-            a line every ~5%); False: silent.
+        progress: a progress bar on a terminal and a summary line otherwise
+            (None or True); False: silent.
     """
 
     variant: str
@@ -638,45 +639,6 @@ def _init_from(model: nn.Module, path: Path, *, objects: Sequence[str], num_keyp
             rows = min(src.shape[0], dst.shape[0])
             dst[:rows].copy_(src[:rows])
     return loaded.meta
-
-
-class _Progress:
-    """A one-line progress bar on a terminal, or a line every ~5% of the run otherwise."""
-
-    def __init__(self, total: int, start: int, title: str, enabled: bool | None, stream: TextIO = sys.stderr):
-        self.total, self.title, self.stream = total, title, stream
-        self.tty = bool(getattr(stream, "isatty", lambda: False)())
-        self.enabled = True if enabled is None else enabled
-        self.every = max(1, total // 20)
-        self.loss = self.ips = None
-        self.t0 = time.perf_counter()
-        self.start = start
-
-    def update(self, step: int, losses: Mapping[str, float], ips: float) -> None:
-        if not self.enabled:
-            return
-        a = 0.1
-        self.loss = dict(losses) if self.loss is None else {k: (1 - a) * self.loss.get(k, v) + a * v for k, v in losses.items()}
-        self.ips = ips if self.ips is None else (1 - a) * self.ips + a * ips
-        done = step - self.start
-        eta = (time.perf_counter() - self.t0) / max(1, done) * (self.total - step)
-        terms = " ".join(f"{k} {v:.3f}" for k, v in self.loss.items() if k != "total")
-        text = (f"{self.title} {step}/{self.total} loss {self.loss['total']:.3f} ({terms}) "
-                f"{self.ips:.1f} img/s eta {int(eta) // 60}:{int(eta) % 60:02d}")
-        if self.tty:
-            width = 24
-            fill = int(width * step / max(1, self.total))
-            self.stream.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {text}\x1b[K")
-            if step == self.total:
-                self.stream.write("\n")
-        elif step % self.every == 0 or step == self.total or step == self.start + 1:
-            self.stream.write(text + "\n")
-        self.stream.flush()
-
-    def close(self) -> None:
-        if self.enabled and self.tty:
-            self.stream.write("\n")
-            self.stream.flush()
 
 
 def _read_log(path: Path, up_to: int | None = None) -> list[dict[str, Any]]:
@@ -953,7 +915,8 @@ class _Loop:
     def run(self, start: int, save: Any) -> int:
         """Train from step ``start`` to the end; returns the number of images seen."""
         self.step = start
-        progress = _Progress(self.total_steps, start, self.title, self.opts.progress)
+        progress = Progress(self.total_steps, self.title, unit="step", initial=start, enabled=self.opts.progress)
+        smooth: dict[str, float] = {}
         images = 0
         t_prev = time.perf_counter()
         t0 = t_prev
@@ -975,7 +938,10 @@ class _Loop:
                               "images_per_s": round(ips, 3), "time_s": round(now - t0, 3)}
                     log.write(json.dumps(record) + "\n")
                     log.flush()
-                    progress.update(self.step, losses, ips)
+                    smooth = {k: v if k not in smooth else 0.9 * smooth[k] + 0.1 * v
+                              for k, v in (losses | {"img/s": ips}).items()}
+                    progress.update(1, " ".join(f"{k} {v:.3f}" for k, v in smooth.items() if k != "img/s")
+                                    + f" {smooth['img/s']:.0f} img/s")
                     if self.step == self.total_steps or (self.checkpoint_every and self.step % self.checkpoint_every == 0):
                         save(self.step)
         except KeyboardInterrupt:
@@ -983,4 +949,5 @@ class _Loop:
             if not in_update and self.step > start:
                 save(self.step)  # between two updates: a consistent state to --resume from
             raise
+        progress.close()
         return images

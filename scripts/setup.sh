@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up pvbench from nothing: system GL libraries (EGL + OSMesa) when missing,
-# a virtual environment in .venv, and the package with its dependencies.
+# a virtual environment in .venv, and the package with its dependencies
+# (EXTRAS=all: with every extra, as `make test` installs it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
@@ -27,7 +28,10 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 "$VENV/bin/python" -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 # torch is pinned in pyproject.toml to the CPU wheel this machine carries.
-"$VENV/bin/python" -m pip install -q -e . 2>&1 | grep -v "is ignored: it is neither a file nor a directory" || true
+# EXTRAS=all (make test) adds every optional part: the test tools, the optional engines.
+target="."
+[ -n "${EXTRAS:-}" ] && target=".[$EXTRAS]"
+"$VENV/bin/python" -m pip install -q -e "$target" 2>&1 | grep -v "is ignored: it is neither a file nor a directory" || true
 "$VENV/bin/python" -c "import pvbench, torch, pyrender, mujoco, cv2, trimesh, pandas" \
   || { echo "setup: the installation is incomplete (see the pip output above)" >&2; exit 1; }
 touch "$VENV/.installed"
