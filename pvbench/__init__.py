@@ -1,6 +1,6 @@
 """pvbench: synthetic data and benchmarks for PVNet-style 6D pose estimation.
 
-Conventions (fixed for the whole code base, see DESIGN):
+Conventions (fixed for the whole code base; README.md, "Conventions"):
 
 * Units: metres and radians in memory; BOP files use millimetres, converted
   once at the I/O boundary (:mod:`pvbench.dataset`).
