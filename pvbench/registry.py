@@ -56,6 +56,7 @@ class Registry(Generic[T]):
         Raises:
             PvbenchError: if ``name`` is already registered.
         """
+        self._load()  # the built-ins first: a user's entry never shadows or precedes them
         if name in self._entries:
             raise PvbenchError(f"{self.kind} '{name}' is already registered")
         self._entries[name] = entry
