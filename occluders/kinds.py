@@ -8,7 +8,8 @@
 
 3D kinds return an :class:`Occluder3D` (which node to show, its rotation and
 tint; the renderer fixes scale and position); the 2D kind returns a
-:class:`Patch` (mask and texture). Register a new kind with
+:class:`Patch` (mask and texture). Kinds live in :data:`OCCLUDER_KINDS`, a
+:class:`~pvbench.registry.Registry`; register a new one with
 :func:`register_kind`.
 """
 
@@ -23,6 +24,7 @@ import numpy as np
 from pvbench.errors import PvbenchError
 from pvbench.geometry.rotations import random_rotation
 from pvbench.mesh import Mesh, mesh_from_arrays
+from pvbench.registry import Registry
 
 
 @dataclass
@@ -54,28 +56,32 @@ class OccluderContext:
 
 @dataclass(frozen=True)
 class OccluderKind:
+    """A registered occluder kind.
+
+    ``make`` is ``make(rng, ctx) -> Occluder3D | None`` for a 3D kind and
+    ``make(rng, ctx, width, height) -> Patch`` (sizes in pixels) for a 2D one.
+    """
+
     name: str
     is_3d: bool
     make: Callable
 
 
-OCCLUDER_KINDS: dict[str, OccluderKind] = {}
+#: Every occluder kind, by name, in registration order.
+OCCLUDER_KINDS: Registry[OccluderKind] = Registry("occluder kind")
 
 
-def register_kind(name: str, is_3d: bool):
-    """Decorator: ``@register_kind("patches", is_3d=False)`` on a factory."""
-
-    def deco(fn):
-        if name in OCCLUDER_KINDS:
-            raise PvbenchError(f"occluder kind '{name}' is already registered")
-        OCCLUDER_KINDS[name] = OccluderKind(name, is_3d, fn)
-        return fn
-
-    return deco
+def register_kind(name: str, is_3d: bool) -> Callable[[Callable], Callable]:
+    """Decorator: ``@register_kind("patches", is_3d=False)`` registers a factory as a kind."""
+    return OCCLUDER_KINDS.decorator(name, make=lambda fn: OccluderKind(name, is_3d, fn))
 
 
 def parse_kinds(text: str) -> tuple[str, ...]:
-    """``"objects,primitives,patches"`` -> names, each checked against the registry."""
+    """``"objects,primitives,patches"`` -> names, each checked against the registry.
+
+    Raises:
+        PvbenchError: for no name or an unknown one, listing the known kinds.
+    """
     names = tuple(n.strip() for n in text.split(",") if n.strip())
     unknown = [n for n in names if n not in OCCLUDER_KINDS]
     if not names or unknown:

@@ -127,11 +127,16 @@ def max_cover(visible: np.ndarray, silhouette: np.ndarray) -> int:
 
 
 def paste_region(mask: np.ndarray, x: int, y: int, shape: tuple[int, int]) -> tuple[slice, slice, slice, slice]:
-    """Slices (image rows, image cols, patch rows, patch cols) for pasting a patch at ``(x, y)``, clipped."""
+    """Slices (image rows, image cols, patch rows, patch cols) for pasting ``mask`` (h, w) with its
+    top-left corner at image pixel ``(x, y)`` into an image of ``shape`` (H, W), clipped to the image.
+
+    The image and patch slices have equal lengths; both are empty when the
+    patch lies wholly outside the image.
+    """
     H, W = shape
     h, w = mask.shape
-    ix0, iy0 = max(0, x), max(0, y)
-    ix1, iy1 = min(W, x + w), min(H, y + h)
+    ix0, iy0 = min(W, max(0, x)), min(H, max(0, y))
+    ix1, iy1 = max(ix0, min(W, x + w)), max(iy0, min(H, y + h))
     return slice(iy0, iy1), slice(ix0, ix1), slice(iy0 - y, iy1 - y), slice(ix0 - x, ix1 - x)
 
 

@@ -278,7 +278,7 @@ class ObjectScene:
         _, _, bw, bh = cv2.boundingRect(t.visible.astype(np.uint8))
         extent = float(max(bw, bh))
         for attempt in range(6):
-            kind = OCCLUDER_KINDS[kinds[int(rng.integers(len(kinds)))]]
+            kind = OCCLUDER_KINDS.get(kinds[int(rng.integers(len(kinds)))])
             ctx = self._context(used)
             grow = 1.35**attempt * max(1.0, np.sqrt(need / max(1, t.visible.sum()) / 0.4))
             if kind.is_3d:

@@ -682,7 +682,7 @@ class RobotScene:
             if kind == "patches":
                 size = extent * rng.uniform(0.5, 1.0) * grow
                 aspect = rng.uniform(0.5, 2.0)
-                patch = OCCLUDER_KINDS["patches"].make(rng, ctx, size * np.sqrt(aspect), size / np.sqrt(aspect))
+                patch = OCCLUDER_KINDS.get("patches").make(rng, ctx, size * np.sqrt(aspect), size / np.sqrt(aspect))
                 if self._place_patch(rng, t, patch, need, tol, others, cu, cv, patches):
                     return True
                 continue
