@@ -22,6 +22,8 @@ def workspace() -> Path:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from pvbench.render.scenes import SCENES  # cheap: the scenes' modules load when one is built
+
     parser.description = __doc__.split("\n\n")[0].split(": ", 1)[1] if __doc__ else None
     p = parser
     p.add_argument("--objects", default="duck,cat", help="target objects, comma-separated (duck,cat)")
@@ -43,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="in-plane rotation drawn from +-DEG degrees (45, LINEMOD-like; 180: any)")
     p.add_argument("--backgrounds", type=Path, help="folder of background images (default: procedural textures)")
     p.add_argument("--models", type=Path, help="BOP models folder (default: the bundled stand-ins)")
-    p.add_argument("--scene", default="object", choices=["object", "robot"], help="scene kind (object)")
+    p.add_argument("--scene", default="object", choices=SCENES.names(), help="scene kind (object)")
     p.add_argument("--env", default="land", choices=["land", "surface", "underwater"], help="robot scene environment (land)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset rendered with another config")
     p.add_argument("--preview", type=Path, metavar="PNG", help="also write a contact sheet of a few samples")
