@@ -11,11 +11,23 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
+import numpy as np
+
 from pvbench.geometry.camera import LINEMOD_CAMERA, Camera
 from pvbench.occluders.occlusion import OcclusionSpec
 
 #: Split names and their index in the per-image seed.
 SPLITS = {"train": 0, "test": 1, "val": 2}
+
+
+def image_seed(dataset_seed: int, split: str, index: int) -> int:
+    """The per-image seed: from the dataset seed, the split and the image index.
+
+    Every draw of an image comes from it, so one worker, N workers, or a run
+    killed and resumed render the same image.
+    """
+    ss = np.random.SeedSequence([int(dataset_seed), SPLITS[split], int(index)])
+    return int(ss.generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
 @dataclass(frozen=True)

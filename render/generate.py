@@ -1,7 +1,7 @@
 """Dataset generation: folders, resume, workers, determinism.
 
 * Every image has its own seed, derived from the dataset seed, the split and
-  the image index (:func:`~pvbench.render.object_scene.image_seed`), so one
+  the image index (:func:`~pvbench.render.config.image_seed`), so one
   worker, N workers, or a run killed and resumed write the same bytes.
 * An image is complete once its records are in the scene's JSON files; a
   re-run renders only the missing images (identical bytes for any image file a
@@ -29,8 +29,8 @@ from pvbench.errors import PvbenchError
 from pvbench.progress import Progress
 from pvbench.render import backends
 from pvbench.render.config import SPLITS, RenderConfig
+from pvbench.render.labelling import IMAGES_PER_SCENE
 
-IMAGES_PER_SCENE = 1000
 CHUNK = 2  # images per task sent to a worker
 
 

@@ -24,8 +24,10 @@ Per image (all draws from the image's own generator):
    patches; the measured occlusion is ``1 - visible / full``.
 
 An image whose targets do not all land within ``tolerance`` of their request
-is drawn again (up to ``MAX_ATTEMPTS`` times, then an error), so no target is
-silently kept with the wrong occlusion.
+is drawn again (up to :data:`~pvbench.render.occlusion_control.MAX_ATTEMPTS`
+times, then an error), so no target is silently kept with the wrong occlusion.
+Occlusion control and labelling are shared with the robot scene
+(:mod:`pvbench.render.occlusion_control`, :mod:`pvbench.render.labelling`).
 """
 
 from __future__ import annotations
@@ -35,26 +37,23 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pvbench.dataset.labels import ImageLabel, Sample, TargetLabel
+from pvbench.dataset.labels import Sample
 from pvbench.dataset.models import ModelSet
-from pvbench.dataset.writer import gt_info
 from pvbench.errors import PvbenchError
 from pvbench.geometry.bbox import bbox_corners
 from pvbench.geometry.camera import project_points
-from pvbench.geometry.raster import rasterize_silhouette
 from pvbench.geometry.rotations import random_view_rotation
 from pvbench.geometry.transforms import make_transform
 from pvbench.occluders.kinds import OCCLUDER_KINDS, Occluder3D, OccluderContext, Patch, primitive_meshes
-from pvbench.occluders.placement import choose_shift, max_cover, paste_region, pixels_to_hide, share_goals
+from pvbench.occluders.placement import choose_shift, paste_region
+from pvbench.render import labelling
+from pvbench.render import occlusion_control as oc
 from pvbench.render.antialias import MODES as ANTIALIAS_MODES
 from pvbench.render.antialias import antialias_edges
 from pvbench.render.backgrounds import make_backgrounds, texture
-from pvbench.render.config import SPLITS, RenderConfig
+from pvbench.render.config import RenderConfig, image_seed
 from pvbench.render.engine import Engine, Light
 
-MAX_ATTEMPTS = 40
-#: Placement aims this close to the requested occlusion (the acceptance tolerance is wider).
-AIM = 0.015
 DEPTH_EQ = 1e-4  # metres: "same surface" when comparing depths
 #: An occluder moved to its chosen place is re-rendered (not predicted from the
 #: shifted silhouette) when it comes this close to another target.
@@ -74,12 +73,6 @@ def _grow(mask: np.ndarray, px: int) -> np.ndarray:
     if not mask.any():
         return mask
     return cv2.dilate(mask.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)) > 0
-
-
-def image_seed(dataset_seed: int, split: str, index: int) -> int:
-    """The per-image seed: from the dataset seed, the split and the image index."""
-    ss = np.random.SeedSequence([int(dataset_seed), SPLITS[split], int(index)])
-    return int(ss.generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
 def target_key(obj_id: int) -> str:
@@ -126,26 +119,38 @@ class ObjectScene:
         """Render image ``index`` of ``split`` (deterministic for the config)."""
         seed = image_seed(self.cfg.seed, split, index)
         rng = np.random.default_rng(seed)
-        ids = [self.target_ids[index % len(self.target_ids)]] if self.cfg.one_per_image else list(self.target_ids)
-        last = ""
-        for _ in range(MAX_ATTEMPTS):
-            result = self._attempt(rng, ids)
-            if isinstance(result, str):
-                last = result
-                continue
-            rgb, depth_raw, targets, masks, visibs = result
-            scene_id, im_id = divmod(index, 1000)
-            lab = ImageLabel(split, scene_id, im_id, self.cam, self.cfg.depth_scale, targets, "object", seed)
-            return Sample(lab, rgb, depth_raw, masks, visibs)
-        raise PvbenchError(
-            f"image {index} of {split}: no placement reached the requested occlusion within "
-            f"{self.cfg.tolerance} after {MAX_ATTEMPTS} draws ({last}); try a wider --occlusion range, "
-            "smaller objects in view (a larger distance) or other --occluders"
-        )
+        ids = labelling.image_targets(self.target_ids, index, self.cfg.one_per_image)
+        frame = oc.first_success(lambda: self._attempt(rng, ids))
+        if isinstance(frame, str):
+            raise oc.unreachable(f"image {index} of {split}", self.cfg.tolerance, frame)
+        return labelling.make_sample(split, index, seed, self.cam, self.cfg.depth_scale, "object", frame)
 
     def _attempt(self, rng: np.random.Generator, ids: list[int]):
-        eng, cam = self.engine, self.cam
-        W, H = cam.width, cam.height
+        """One draw of the image: ``(rgb, depth_raw, labels, masks, visibs)``, or why it failed."""
+        targets = self._measure_targets(rng, ids)
+        if isinstance(targets, str):
+            return targets
+        shown = [target_key(t.obj_id) for t in targets]
+        patches: list[tuple[Patch, int, int]] = []
+        used_keys = set(shown)
+
+        def place(t: _Target, need: int, others: np.ndarray) -> bool:
+            placed = self._place_occluder(rng, t, need, others, used_keys, patches)
+            if placed is None:
+                return False
+            shown.append(placed)  # "patch" too: it keeps the final pass full-frame
+            used_keys.add(placed)
+            return True
+
+        failed = oc.hide_targets(rng, targets, self.cfg.occluders_per_target, place,
+                                 "a target is truncated by the border beyond its occlusion")
+        if failed:
+            return failed
+        return self._final_pass(rng, targets, shown, patches)
+
+    def _measure_targets(self, rng: np.random.Generator, ids: list[int]) -> list[_Target] | str:
+        """Targets posed and measured alone (full mask, depth, whole projection), or why not."""
+        eng = self.engine
         poses = self._place_targets(rng, ids)
         if poses is None:
             return "targets do not fit in the image without overlapping"
@@ -157,69 +162,36 @@ class ObjectScene:
             n_in = int(full.sum())
             if n_in < 30:
                 return "a target is too small in the image"
-            px_all = n_in + self._pixels_beyond_border(obj_id, T, full)
+            px_all = n_in + labelling.pixels_beyond_border(self.cam, self.models, obj_id, T, full)
             targets.append(_Target(obj_id, T, self.cfg.occlusion.draw(rng), full, d, px_all, full.copy()))
-        all_full = np.zeros((H, W), bool)
-        for t in targets:
-            all_full |= t.full
-        shown = [target_key(t.obj_id) for t in targets]
-        patches: list[tuple[Patch, int, int]] = []
-        used_keys = set(shown)
-        for t in targets:
-            trunc = 1.0 - t.full.sum() / t.px_all
-            if trunc > t.occ + AIM:
-                return f"a target is truncated by the border beyond its occlusion ({trunc:.2f} > {t.occ:.2f})"
-            if t.occ - trunc <= AIM:
-                continue
-            others = all_full & ~t.full
-            for goal_frac in share_goals(rng, trunc, t.occ, self.cfg.occluders_per_target):
-                need = pixels_to_hide(goal_frac, int(t.full.sum()), t.px_all, int(t.visible.sum()))
-                if need <= 0:
-                    continue
-                placed = self._place_occluder(rng, t, need, others, used_keys, patches)
-                if placed is None:
-                    return "no occluder placement covered the wanted share"
-                if isinstance(placed, str):
-                    shown.append(placed)
-                    used_keys.add(placed)
-        # the final colour pass
+        return targets
+
+    def _final_pass(self, rng: np.random.Generator, targets: list[_Target], shown: list[str],
+                    patches: list[tuple[Patch, int, int]]):
+        """The colour + depth pass over a background, patches pasted, and the labels measured."""
+        eng, cam = self.engine, self.cam
+        W, H = cam.width, cam.height
         eng.set_lights(self._lights(rng), np.full(3, rng.uniform(0.15, 0.5)))
         color, depth = eng.render(shown)
         bg = self.backgrounds.draw(rng, W, H)
         rgb = np.where(depth[..., None] > 0, color[..., :3], bg)
-        patch_mask = np.zeros((H, W), bool)
+        labelling.paste_patches(rgb, patches)
+        patch_mask = labelling.patch_mask(patches, (H, W))
+        visible = [t.full & (np.abs(depth - t.depth) <= DEPTH_EQ) & ~patch_mask for t in targets]
+        measured = labelling.measure_targets(targets, visible, self.cfg.tolerance, cam, self.models)
+        if isinstance(measured, str):
+            return measured
+        labels, masks, visibs = measured
         depth_m = depth.astype(np.float64)
-        for patch, x, y in patches:
-            ri, ci, rp, cp = paste_region(patch.mask, x, y, (H, W))
-            m = patch.mask[rp, cp]
-            rgb[ri, ci][m] = patch.rgb[rp, cp][m]
-            region = depth_m[ri, ci]
-            region[m] = 0.0  # filled below with the patch plane's depth
-            patch_mask[ri, ci] |= m
-        out_targets, masks, visibs = [], [], []
-        for t in targets:
-            vis = t.full & (np.abs(depth - t.depth) <= DEPTH_EQ) & ~patch_mask
-            occ = 1.0 - vis.sum() / t.px_all
-            if abs(occ - t.occ) > self.cfg.tolerance:
-                return f"measured occlusion {occ:.3f} vs requested {t.occ:.3f}"
-            masks.append(t.full)
-            visibs.append(vis)
-            kp = project_points(cam.K, t.T, self.models.keypoints(t.obj_id))
-            out_targets.append(TargetLabel(t.obj_id, t.T, keypoints_2d=kp, occlusion_requested=float(t.occ)))
         # patches are cardboard cut-outs just in front of the nearest target behind them
         if patches:
             z_patch = 0.9 * min(float(t.depth[t.full].min()) for t in targets)
             depth_m[patch_mask] = z_patch
         if self.cfg.antialias == "edges":
             rgb = antialias_edges(rgb, depth_m)
-        depth_raw = self._depth_raw(depth_m)
-        for lab, full, vis, t in zip(out_targets, masks, visibs, targets):
-            info = gt_info(full, vis, depth_raw, t.px_all)
-            lab.bbox_obj, lab.bbox_visib = info["bbox_obj"], info["bbox_visib"]
-            lab.px_count_all, lab.px_count_valid = info["px_count_all"], info["px_count_valid"]
-            lab.px_count_visib, lab.visib_fract = info["px_count_visib"], info["visib_fract"]
-            lab.occlusion_measured = 1.0 - info["visib_fract"]
-        return np.ascontiguousarray(rgb), depth_raw, out_targets, masks, visibs
+        depth_raw = labelling.depth_to_raw(depth_m, self.cfg.depth_scale)
+        labelling.fill_gt_info(labels, masks, visibs, [t.px_all for t in targets], depth_raw)
+        return np.ascontiguousarray(rgb), depth_raw, labels, masks, visibs
 
     # --- pieces ------------------------------------------------------------------
 
@@ -248,16 +220,6 @@ class ObjectScene:
                 return None
         return poses
 
-    def _pixels_beyond_border(self, obj_id: int, T: np.ndarray, full: np.ndarray) -> int:
-        """Pixels of the projection outside the image (0 unless the mask touches the border)."""
-        if not (full[0].any() or full[-1].any() or full[:, 0].any() or full[:, -1].any()):
-            return 0
-        mesh = self.models.mesh(obj_id)
-        W, H = self.cam.width, self.cam.height
-        pad = max(W, H)
-        sil = rasterize_silhouette(self.cam.K, T, mesh.vertices, mesh.faces, W, H, pad=pad)
-        return int(sil.sum() - sil[pad : pad + H, pad : pad + W].sum())
-
     def _context(self, used: set[str]) -> OccluderContext:
         objs = {
             target_key(i): self.models.mesh(i).diameter
@@ -270,17 +232,14 @@ class ObjectScene:
     def _place_occluder(self, rng, t: _Target, need: int, others: np.ndarray, used: set[str], patches: list):
         """Hide ``need`` more pixels of target ``t``; returns the node key, "patch", or None."""
         kinds = list(self.cfg.occluder_kinds)
-        tol = max(1, int(AIM * t.px_all))
-        import cv2
-
-        mom = cv2.moments(t.visible.astype(np.uint8), binaryImage=True)
-        cu, cv = mom["m10"] / mom["m00"], mom["m01"] / mom["m00"]
-        _, _, bw, bh = cv2.boundingRect(t.visible.astype(np.uint8))
-        extent = float(max(bw, bh))
+        aim = oc.aim_at(t)
+        if aim is None:
+            return None
+        (cu, cv), tol = aim.centre, aim.tol
         for attempt in range(6):
             kind = OCCLUDER_KINDS.get(kinds[int(rng.integers(len(kinds)))])
             ctx = self._context(used)
-            grow = 1.35**attempt * max(1.0, np.sqrt(need / max(1, t.visible.sum()) / 0.4))
+            grow = oc.grow_factor(1.35, attempt, need, t.visible)
             if kind.is_3d:
                 occ = kind.make(rng, ctx)
                 if occ is None:
@@ -289,10 +248,8 @@ class ObjectScene:
                 if key is not None:
                     return key
             else:
-                size = extent * rng.uniform(0.5, 1.0) * grow
-                aspect = rng.uniform(0.5, 2.0)
-                patch = kind.make(rng, ctx, size * np.sqrt(aspect), size / np.sqrt(aspect))
-                if self._place_patch(rng, t, patch, need, tol, others, cu, cv, patches):
+                patch = kind.make(rng, ctx, *oc.patch_size(rng, aim.extent, grow))
+                if oc.place_patch(rng, t, patch, need, aim, others, patches):
                     return "patch"
         return None
 
@@ -331,7 +288,7 @@ class ObjectScene:
                 # Far from every other target, the shifted silhouette stands in for a
                 # re-render: a shift parallel to the image plane moves the silhouette
                 # almost rigidly (by a pixel or two at its near and far ends), well
-                # inside the gap between AIM and the acceptance tolerance; the final
+                # inside the gap between oc.AIM and the acceptance tolerance; the final
                 # pass measures the real occlusion of every target anyway.
                 eng.place(occ.key, T, scale)
                 t.visible &= ~moved
@@ -345,28 +302,6 @@ class ObjectScene:
         eng.hide_all()
         return None
 
-    def _place_patch(self, rng, t: _Target, patch: Patch, need, tol, others, cu, cv, patches) -> bool:
-        H, W = t.full.shape
-        h, w = patch.mask.shape
-        x, y = int(round(cu - w / 2)), int(round(cv - h / 2))
-        sil = np.zeros((H, W), bool)
-        ri, ci, rp, cp = paste_region(patch.mask, x, y, (H, W))
-        sil[ri, ci] = patch.mask[rp, cp]
-        if sil.sum() < patch.mask.sum():  # keep the provisional patch wholly in the image
-            return False
-        if max_cover(t.visible, sil) < need - tol:
-            return False
-        p = choose_shift(rng, t.visible, sil, need, tol, others, max_shift=None)
-        if p is None:
-            return False
-        x, y = x + p.dx, y + p.dy
-        sil = np.zeros((H, W), bool)
-        ri, ci, rp, cp = paste_region(patch.mask, x, y, (H, W))
-        sil[ri, ci] = patch.mask[rp, cp]
-        t.visible &= ~sil
-        patches.append((patch, x, y))
-        return True
-
     def _lights(self, rng: np.random.Generator) -> list[Light]:
         lo, hi = self.cfg.lights
         out = []
@@ -376,11 +311,6 @@ class ObjectScene:
             colour = np.clip(1.0 - rng.uniform(0, 0.25, 3), 0, 1)
             out.append(Light(d / np.linalg.norm(d), colour, float(rng.uniform(1.5, 5.0))))
         return out
-
-    def _depth_raw(self, depth_m: np.ndarray) -> np.ndarray:
-        raw = np.rint(depth_m * (1000.0 / self.cfg.depth_scale))
-        raw[(raw > 65535) | (depth_m <= 0)] = 0
-        return raw.astype(np.uint16)
 
     def close(self) -> None:
         self.engine.close()

@@ -47,8 +47,10 @@ draws from the image's own generator, seeded by
    ``cam_K`` and the object scene's datasets agree.
 
 An image whose targets do not all land within ``tolerance`` of their request
-is drawn again (the physics is kept), up to ``MAX_ATTEMPTS`` times, then an
-error, as in the object scene.
+is drawn again (the physics is kept), up to
+:data:`~pvbench.render.occlusion_control.MAX_ATTEMPTS` times, then an error,
+as in the object scene (occlusion control and labelling are shared:
+:mod:`pvbench.render.occlusion_control`, :mod:`pvbench.render.labelling`).
 
 Options in ``RenderConfig.extra`` (part of the dataset's identity):
 ``turbidity`` (1.0), ``caustics`` (0.3), ``particles`` (60) for the
@@ -66,26 +68,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pvbench.dataset.labels import ImageLabel, Sample, TargetLabel
+from pvbench.dataset.labels import Sample
 from pvbench.dataset.models import ModelSet
-from pvbench.dataset.writer import gt_info
 from pvbench.errors import PvbenchError
 from pvbench.geometry.bbox import bbox_corners
 from pvbench.geometry.camera import CV_TO_GL, project_points
-from pvbench.geometry.raster import rasterize_silhouette
 from pvbench.geometry.rotations import axis_angle_to_matrix, matrix_to_quaternion, random_rotation
 from pvbench.geometry.transforms import invert_transform, make_transform
 from pvbench.occluders.kinds import OCCLUDER_KINDS, OccluderContext, Patch
-from pvbench.occluders.placement import Placement, choose_shift, max_cover, overlap_map, paste_region, pixels_to_hide, share_goals
+from pvbench.occluders.placement import Placement, choose_shift
+from pvbench.render import labelling
+from pvbench.render import occlusion_control as oc
 from pvbench.render import robot_model as rm
 from pvbench.render import robot_physics as rp
 from pvbench.render.backgrounds import texture
-from pvbench.render.config import RenderConfig
-from pvbench.render.object_scene import image_seed
+from pvbench.render.config import RenderConfig, image_seed
+from pvbench.render.occlusion_control import AIM
 from pvbench.render.underwater import WaterOptics, apply_underwater
 
-MAX_ATTEMPTS = 40
-AIM = 0.015  # placement aims this close to the request (acceptance: RenderConfig.tolerance)
 #: The largest model the robot's world takes (m): twice the robot's diameter.
 MAX_TARGET_DIAMETER = 0.6
 MIN_PIXELS = 30
@@ -249,25 +249,14 @@ class RobotScene:
         """Render image ``index`` of ``split`` (deterministic for the config and backend)."""
         seed = image_seed(self.cfg.seed, split, index)
         rng = np.random.default_rng(seed)
-        ids = [self.target_ids[index % len(self.target_ids)]] if self.cfg.one_per_image else list(self.target_ids)
+        ids = labelling.image_targets(self.target_ids, index, self.cfg.one_per_image)
         robot_state = self._simulate(rng)
-        last = ""
         water_rng = np.random.default_rng(np.random.SeedSequence([seed, WATER_STREAM]))
-        for _ in range(MAX_ATTEMPTS):
-            result = self._attempt(rng, ids, water_rng)
-            if isinstance(result, str):
-                last = result
-                continue
-            rgb, depth_raw, targets, masks, visibs = result
-            scene_id, im_id = divmod(index, 1000)
-            lab = ImageLabel(split, scene_id, im_id, self.cam, self.cfg.depth_scale, targets, self.env, seed,
-                             extra={"robot": robot_state})
-            return Sample(lab, rgb, depth_raw, masks, visibs)
-        raise PvbenchError(
-            f"image {index} of {split} ({self.env}): no placement reached the requested occlusion within "
-            f"{self.cfg.tolerance} after {MAX_ATTEMPTS} draws ({last}); try a wider --occlusion range, "
-            "smaller objects in view (a larger distance) or other --occluders"
-        )
+        frame = oc.first_success(lambda: self._attempt(rng, ids, water_rng))
+        if isinstance(frame, str):
+            raise oc.unreachable(f"image {index} of {split} ({self.env})", self.cfg.tolerance, frame)
+        return labelling.make_sample(split, index, seed, self.cam, self.cfg.depth_scale, self.env, frame,
+                                     extra={"robot": robot_state})
 
     # --- physics -------------------------------------------------------------------------------
 
@@ -365,15 +354,13 @@ class RobotScene:
             self._kinematics()
             owner, _ = eng.segment(self.data, {rm.GROUP_TARGET}, w.geom_owner, False, _roi(targets, W, H))
         roi = _roi(targets, W, H)  # every target lies in it: the passes that only measure targets render it alone
-        all_full = np.zeros((H, W), bool)
         for t in targets:
             t.T = self._pose_label(t.prop)
             t.full = owner == w.props.index(t.prop)
             n_in = int(t.full.sum())
             if n_in < MIN_PIXELS:
                 return "a target is too small in the image"
-            t.px_all = n_in + self._pixels_beyond_border(t.obj_id, t.T, t.full)
-            all_full |= t.full
+            t.px_all = n_in + labelling.pixels_beyond_border(cam, self.models, t.obj_id, t.T, t.full)
         # natural scatter, counted as occlusion
         self._scatter(rng, targets, view)
         self._kinematics()
@@ -395,36 +382,23 @@ class RobotScene:
                 t.visible = t.full & (vis_owner == w.props.index(t.prop))
         used: set[str] = set()
         patches: list[tuple[Patch, int, int]] = []
-        for t in targets:
-            hidden = 1.0 - t.visible.sum() / t.px_all
-            if hidden > t.occ + AIM:
-                return f"the environment hides a target beyond its occlusion ({hidden:.2f} > {t.occ:.2f})"
-            if t.occ - hidden <= AIM:
-                continue
-            others = all_full & ~t.full
-            for goal_frac in share_goals(rng, hidden, t.occ, self.cfg.occluders_per_target):
-                need = pixels_to_hide(goal_frac, int(t.full.sum()), t.px_all, int(t.visible.sum()))
-                if need <= 0:
-                    continue
-                if not self._place_occluder(rng, t, need, others, used, patches, view):
-                    return "no occluder placement covered the wanted share"
+
+        def place(t: _Target, need: int, others: np.ndarray) -> bool:
+            return self._place_occluder(rng, t, need, others, used, patches, view)
+
+        failed = oc.hide_targets(rng, targets, self.cfg.occluders_per_target, place,
+                                 "the environment hides a target beyond its occlusion")
+        if failed:
+            return failed
         # the final passes: masks and depth first (an attempt that misses its occlusion stops here), then colour
         self._kinematics()
         owner, depth = eng.segment(self.data, ALL_GROUPS, w.geom_owner)
-        patch_mask = np.zeros((H, W), bool)
-        for patch, x, y in patches:
-            ri, ci, rp_, cp = paste_region(patch.mask, x, y, (H, W))
-            patch_mask[ri, ci] |= patch.mask[rp_, cp]
-        out_targets, masks, visibs = [], [], []
-        for t in targets:
-            vis = t.full & (owner == w.props.index(t.prop)) & ~patch_mask
-            occ = 1.0 - vis.sum() / t.px_all
-            if abs(occ - t.occ) > self.cfg.tolerance:
-                return f"measured occlusion {occ:.3f} vs requested {t.occ:.3f}"
-            masks.append(t.full)
-            visibs.append(vis)
-            kp = project_points(cam.K, t.T, self.models.keypoints(t.obj_id))
-            out_targets.append(TargetLabel(t.obj_id, t.T, keypoints_2d=kp, occlusion_requested=float(t.occ)))
+        patch_mask = labelling.patch_mask(patches, (H, W))
+        visible = [t.full & (owner == w.props.index(t.prop)) & ~patch_mask for t in targets]
+        measured = labelling.measure_targets(targets, visible, self.cfg.tolerance, cam, self.models)
+        if isinstance(measured, str):
+            return measured
+        out_targets, masks, visibs = measured
         depth_m = depth.astype(np.float64)
         if patches:  # cut-outs just in front of the nearest target behind them
             near = []
@@ -434,21 +408,13 @@ class RobotScene:
                             else float(t.T[2, 3]) - 0.5 * self.models.mesh(t.obj_id).diameter)
             depth_m[patch_mask] = 0.9 * min(near)
         rgb = _soften_edges(eng.color(self.data, ALL_GROUPS), owner, depth)
-        for patch, x, y in patches:
-            ri, ci, rp_, cp = paste_region(patch.mask, x, y, (H, W))
-            m = patch.mask[rp_, cp]
-            rgb[ri, ci][m] = patch.rgb[rp_, cp][m]
+        labelling.paste_patches(rgb, patches)
         if self.env == "underwater" and self.optics.turbidity > 0:
             # its own generator: the water's look never changes the scene's draws
             pts = self._world_points(depth_m, view) if self.optics.caustics > 0 else None
             rgb = apply_underwater(rgb, depth_m, cam.K, self.optics, water_rng, pts, rm.WATER_Z)
-        depth_raw = self._depth_raw(depth_m)
-        for lab, full, vis, t in zip(out_targets, masks, visibs, targets):
-            info = gt_info(full, vis, depth_raw, t.px_all)
-            lab.bbox_obj, lab.bbox_visib = info["bbox_obj"], info["bbox_visib"]
-            lab.px_count_all, lab.px_count_valid = info["px_count_all"], info["px_count_valid"]
-            lab.px_count_visib, lab.visib_fract = info["px_count_visib"], info["visib_fract"]
-            lab.occlusion_measured = 1.0 - info["visib_fract"]
+        depth_raw = labelling.depth_to_raw(depth_m, self.cfg.depth_scale)
+        labelling.fill_gt_info(out_targets, masks, visibs, [t.px_all for t in targets], depth_raw)
         return np.ascontiguousarray(rgb), depth_raw, out_targets, masks, visibs
 
     # --- targets -------------------------------------------------------------------------------
@@ -562,15 +528,6 @@ class RobotScene:
             t.box = boxes[-1]
         return True
 
-    def _pixels_beyond_border(self, obj_id: int, T: np.ndarray, full: np.ndarray) -> int:
-        if not (full[0].any() or full[-1].any() or full[:, 0].any() or full[:, -1].any()):
-            return 0
-        mesh = self.models.mesh(obj_id)
-        W, H = self.cam.width, self.cam.height
-        pad = max(W, H)
-        sil = rasterize_silhouette(self.cam.K, T, mesh.vertices, mesh.faces, W, H, pad=pad)
-        return int(sil.sum() - sil[pad : pad + H, pad : pad + W].sum())
-
     # --- environment ------------------------------------------------------------------------------
 
     def _set_light(self, rng: np.random.Generator) -> None:
@@ -666,24 +623,17 @@ class RobotScene:
 
     def _place_occluder(self, rng, t: _Target, need: int, others, used: set[str], patches: list, view) -> bool:
         """Hide ``need`` more pixels of target ``t``; True when an occluder was placed."""
-        import cv2
-
-        tol = max(1, int(AIM * t.px_all))
-        mom = cv2.moments(t.visible.astype(np.uint8), binaryImage=True)
-        if mom["m00"] == 0:
+        aim = oc.aim_at(t)
+        if aim is None:
             return False
-        cu, cv = mom["m10"] / mom["m00"], mom["m01"] / mom["m00"]
-        _, _, bw, bh = cv2.boundingRect(t.visible.astype(np.uint8))
-        extent = float(max(bw, bh))
+        (cu, cv), tol = aim.centre, aim.tol
         for attempt in range(6):
             kind = self._draw_kind(rng)
-            grow = 1.3**attempt * max(1.0, np.sqrt(need / max(1, t.visible.sum()) / 0.4))
+            grow = oc.grow_factor(1.3, attempt, need, t.visible)
             ctx = self._context(used)
             if kind == "patches":
-                size = extent * rng.uniform(0.5, 1.0) * grow
-                aspect = rng.uniform(0.5, 2.0)
-                patch = OCCLUDER_KINDS.get("patches").make(rng, ctx, size * np.sqrt(aspect), size / np.sqrt(aspect))
-                if self._place_patch(rng, t, patch, need, tol, others, cu, cv, patches):
+                patch = OCCLUDER_KINDS.get("patches").make(rng, ctx, *oc.patch_size(rng, aim.extent, grow))
+                if oc.place_patch(rng, t, patch, need, aim, others, patches):
                     return True
                 continue
             pool = ctx.object_keys if kind == "objects" else ctx.primitive_keys
@@ -891,26 +841,6 @@ class RobotScene:
                 return False
         return False
 
-    def _place_patch(self, rng, t: _Target, patch: Patch, need, tol, others, cu, cv, patches) -> bool:
-        H, W = t.full.shape
-        h, w = patch.mask.shape
-        x, y = int(round(cu - w / 2)), int(round(cv - h / 2))
-        sil = np.zeros((H, W), bool)
-        ri, ci, rp_, cp = paste_region(patch.mask, x, y, (H, W))
-        sil[ri, ci] = patch.mask[rp_, cp]
-        if sil.sum() < patch.mask.sum() or max_cover(t.visible, sil) < need - tol:
-            return False
-        p = choose_shift(rng, t.visible, sil, need, tol, others, max_shift=None)
-        if p is None:
-            return False
-        x, y = x + p.dx, y + p.dy
-        sil = np.zeros((H, W), bool)
-        ri, ci, rp_, cp = paste_region(patch.mask, x, y, (H, W))
-        sil[ri, ci] = patch.mask[rp_, cp]
-        t.visible &= ~sil
-        patches.append((patch, x, y))
-        return True
-
     # --- outputs ---------------------------------------------------------------------------------
 
     def _world_points(self, depth_m: np.ndarray, view: _View, step: int = 1) -> np.ndarray:
@@ -926,11 +856,6 @@ class RobotScene:
         for i in range(3):
             out[..., i] = (R[i, 0] * u[None, :] + R[i, 1] * v[:, None] + R[i, 2]) * z + c[i]
         return out
-
-    def _depth_raw(self, depth_m: np.ndarray) -> np.ndarray:
-        raw = np.rint(depth_m * (1000.0 / self.cfg.depth_scale))
-        raw[(raw > 65535) | (depth_m <= 0)] = 0
-        return raw.astype(np.uint16)
 
 
 def _soften_edges(rgb: np.ndarray, owner: np.ndarray, depth: np.ndarray) -> np.ndarray:

@@ -1,0 +1,181 @@
+"""Occlusion control shared by the scenes: topping each target up to its requested occlusion.
+
+A scene places its targets, measures what already hides them (the image
+border, the environment), then calls :func:`hide_targets`, which splits each
+target's remaining share among its occluders (:func:`~pvbench.occluders.
+placement.share_goals`) and asks the scene to place one occluder per share.
+A scene places 3D occluders its own way; 2D patches are placed the same way in
+every scene (:func:`place_patch`). The whole image is drawn again
+(:func:`first_success`, at most :data:`MAX_ATTEMPTS` draws) when a target ends
+up outside the acceptance tolerance.
+
+Masks are (H, W) bool, pixel counts are ints, occlusion is a fraction of a
+target's whole projection (``px_all``, beyond the image border too).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol, TypeVar
+
+import cv2
+import numpy as np
+
+from pvbench.errors import PvbenchError
+from pvbench.occluders.kinds import Patch
+from pvbench.occluders.placement import choose_shift, max_cover, paste_region, pixels_to_hide, share_goals
+
+#: Draws of an image before its occlusion is reported as unreachable.
+MAX_ATTEMPTS = 40
+#: Placement aims this close to the requested occlusion (the acceptance tolerance is wider).
+AIM = 0.015
+
+R = TypeVar("R")
+
+
+class OccludedTarget(Protocol):
+    """What occlusion control reads and updates of a scene's target."""
+
+    occ: float  # requested occlusion
+    full: np.ndarray  # (H, W) bool, the target's in-image full mask
+    px_all: int  # pixels of its whole projection
+    visible: np.ndarray  # (H, W) bool, still visible; occluders clear it as they are placed
+
+
+#: ``place(target, need, others) -> bool``: hide ``need`` more pixels of ``target``
+#: without touching ``others`` ((H, W) bool, the other targets); False when no occluder did.
+PlaceOccluder = Callable[[OccludedTarget, int, np.ndarray], bool]
+
+
+def hide_targets(
+    rng: np.random.Generator,
+    targets: list[OccludedTarget],
+    per_target: tuple[int, int],
+    place: PlaceOccluder,
+    hidden_beyond: str,
+) -> str | None:
+    """Place occluders until every target's visible share is down to its request.
+
+    Args:
+        rng: the image's generator.
+        targets: the image's targets, their ``visible`` masks as measured so far.
+        per_target: (min, max) occluders per occluded target.
+        place: the scene's occluder placement (see :data:`PlaceOccluder`).
+        hidden_beyond: the failure to report when a target is already hidden
+            beyond its request ("a target is truncated by the border beyond its occlusion").
+
+    Returns:
+        None when every share was placed, else why the attempt failed.
+    """
+    all_full = np.zeros(targets[0].full.shape, bool)
+    for t in targets:
+        all_full |= t.full
+    for t in targets:
+        hidden = 1.0 - t.visible.sum() / t.px_all
+        if hidden > t.occ + AIM:
+            return f"{hidden_beyond} ({hidden:.2f} > {t.occ:.2f})"
+        if t.occ - hidden <= AIM:
+            continue
+        others = all_full & ~t.full
+        for goal_frac in share_goals(rng, hidden, t.occ, per_target):
+            need = pixels_to_hide(goal_frac, int(t.full.sum()), t.px_all, int(t.visible.sum()))
+            if need <= 0:
+                continue
+            if not place(t, need, others):
+                return "no occluder placement covered the wanted share"
+    return None
+
+
+@dataclass(frozen=True)
+class Aim:
+    """Where one occluder of a target aims: a pixel tolerance, the visible centroid and size."""
+
+    tol: int  # accepted deviation from the wanted pixel count
+    centre: tuple[float, float]  # (u, v) px, centroid of the still-visible pixels
+    extent: float  # px, the longer side of their bounding box
+
+
+def aim_at(t: OccludedTarget) -> Aim | None:
+    """The :class:`Aim` of an occluder of ``t``; None when nothing of ``t`` is visible."""
+    tol = max(1, int(AIM * t.px_all))
+    visible = t.visible.astype(np.uint8)
+    mom = cv2.moments(visible, binaryImage=True)
+    if mom["m00"] == 0:
+        return None
+    _, _, bw, bh = cv2.boundingRect(visible)
+    return Aim(tol, (mom["m10"] / mom["m00"], mom["m01"] / mom["m00"]), float(max(bw, bh)))
+
+
+def grow_factor(base: float, attempt: int, need: int, visible: np.ndarray) -> float:
+    """How much larger than usual the ``attempt``-th try (from 0) at hiding ``need`` pixels draws its occluder.
+
+    Grows by ``base`` per failed try, and with the share of ``visible`` to hide beyond 40 %.
+    """
+    return base**attempt * max(1.0, np.sqrt(need / max(1, visible.sum()) / 0.4))
+
+
+def patch_size(rng: np.random.Generator, extent: float, grow: float) -> tuple[float, float]:
+    """Width and height (px) of a patch for a target ``extent`` px across, scaled by ``grow``."""
+    size = extent * rng.uniform(0.5, 1.0) * grow
+    aspect = rng.uniform(0.5, 2.0)
+    return size * np.sqrt(aspect), size / np.sqrt(aspect)
+
+
+def _pasted(patch: Patch, x: int, y: int, shape: tuple[int, int]) -> np.ndarray:
+    sil = np.zeros(shape, bool)
+    ri, ci, rp, cp = paste_region(patch.mask, x, y, shape)
+    sil[ri, ci] = patch.mask[rp, cp]
+    return sil
+
+
+def place_patch(
+    rng: np.random.Generator,
+    t: OccludedTarget,
+    patch: Patch,
+    need: int,
+    aim: Aim,
+    others: np.ndarray,
+    patches: list[tuple[Patch, int, int]],
+) -> bool:
+    """Shift ``patch`` from ``aim.centre`` so that it hides ``need`` +- ``aim.tol`` pixels of ``t``.
+
+    On success the patch and its top-left corner are appended to ``patches``
+    and its pixels cleared from ``t.visible``.
+    """
+    shape = t.full.shape
+    h, w = patch.mask.shape
+    x, y = int(round(aim.centre[0] - w / 2)), int(round(aim.centre[1] - h / 2))
+    tol = aim.tol
+    sil = _pasted(patch, x, y, shape)
+    if sil.sum() < patch.mask.sum():  # keep the provisional patch wholly in the image
+        return False
+    if max_cover(t.visible, sil) < need - tol:
+        return False
+    p = choose_shift(rng, t.visible, sil, need, tol, others, max_shift=None)
+    if p is None:
+        return False
+    x, y = x + p.dx, y + p.dy
+    t.visible &= ~_pasted(patch, x, y, shape)
+    patches.append((patch, x, y))
+    return True
+
+
+def first_success(attempt: Callable[[], R | str], attempts: int = MAX_ATTEMPTS) -> R | str:
+    """The first result of ``attempt()`` that is not a string (a failure reason); else the last reason."""
+    last = ""
+    for _ in range(attempts):
+        result = attempt()
+        if not isinstance(result, str):
+            return result
+        last = result
+    return last
+
+
+def unreachable(where: str, tolerance: float, reason: str) -> PvbenchError:
+    """The error for an image whose occlusion was not reached in :data:`MAX_ATTEMPTS` draws."""
+    return PvbenchError(
+        f"{where}: no placement reached the requested occlusion within "
+        f"{tolerance} after {MAX_ATTEMPTS} draws ({reason}); try a wider --occlusion range, "
+        "smaller objects in view (a larger distance) or other --occluders"
+    )
