@@ -145,7 +145,7 @@ def _finish(args: argparse.Namespace, result: dict) -> int:
 def _run_robot(args: argparse.Namespace, info: dict, worker_counts: list[int]) -> int:
     """``--scene robot``: labelled frames per second per environment and worker count."""
     from pvbench.errors import PvbenchError
-    from pvbench.render.robot_model import ENVIRONMENTS
+    from pvbench.render.robot.model import ENVIRONMENTS
 
     envs = [e.strip() for e in args.env.split(",") if e.strip()]
     unknown = [e for e in envs if e not in ENVIRONMENTS]

@@ -56,7 +56,7 @@ class RenderConfig:
         depth_scale: millimetres per depth unit in the PNG.
         tolerance: a target is kept only when its measured occlusion is within this of the request.
         seed: dataset seed.
-        scene: ``"object"`` (pyrender) or ``"robot"`` (MuJoCo, :mod:`pvbench.render.robot_scene`).
+        scene: ``"object"`` (pyrender) or ``"robot"`` (MuJoCo, :mod:`pvbench.render.robot.scene`).
         env: the robot scene's environment: ``"land"``, ``"surface"`` or ``"underwater"``
             (ignored by the object scene).
         models: BOP models folder, or None for the bundled models.

@@ -206,14 +206,10 @@ class ObjectScene:
                 u, v = rng.uniform(0, cam.width), rng.uniform(0, cam.height)
                 t = np.array([(u - cam.cx) * z / cam.fx, (v - cam.cy) * z / cam.fy, z])
                 T = make_transform(R, t)
-                uv = project_points(cam.K, T, corners)
-                x0, y0 = uv.min(axis=0)
-                x1, y1 = uv.max(axis=0)
-                if x0 < 1 or y0 < 1 or x1 > cam.width - 2 or y1 > cam.height - 2:
+                box = oc.box_apart(project_points(cam.K, T, corners), boxes, cam.width, cam.height)
+                if box is None:
                     continue
-                if any(x0 < b[2] and b[0] < x1 and y0 < b[3] and b[1] < y1 for b in boxes):
-                    continue
-                boxes.append((x0, y0, x1, y1))
+                boxes.append(box)
                 poses.append(T)
                 break
             else:

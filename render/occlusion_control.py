@@ -32,6 +32,7 @@ MAX_ATTEMPTS = 40
 AIM = 0.015
 
 R = TypeVar("R")
+Box = tuple[float, float, float, float]  # (x0, y0, x1, y1) px, a target's projected 3D box
 
 
 class OccludedTarget(Protocol):
@@ -85,6 +86,21 @@ def hide_targets(
             if not place(t, need, others):
                 return "no occluder placement covered the wanted share"
     return None
+
+
+def box_apart(uv: np.ndarray, boxes: list[Box], width: int, height: int) -> Box | None:
+    """The box of a target's projected 3D box corners ``uv`` (8, 2) px when it lies inside the image
+    (1 px in from the left and top, 2 px from the right and bottom) and overlaps none of ``boxes``; else None.
+
+    Targets kept apart so are hidden only by their own occluders.
+    """
+    x0, y0 = uv.min(axis=0)
+    x1, y1 = uv.max(axis=0)
+    if x0 < 1 or y0 < 1 or x1 > width - 2 or y1 > height - 2:
+        return None
+    if any(x0 < b[2] and b[0] < x1 and y0 < b[3] and b[1] < y1 for b in boxes):
+        return None
+    return (x0, y0, x1, y1)
 
 
 @dataclass(frozen=True)

@@ -132,13 +132,13 @@ def _build_object(config: RenderConfig, models: ModelSet) -> Scene:
 
 
 def _check_robot(config: RenderConfig, models: ModelSet) -> None:
-    from pvbench.render.robot_scene import check_config
+    from pvbench.render.robot.config import check_config
 
     check_config(config, models)
 
 
 def _build_robot(config: RenderConfig, models: ModelSet) -> Scene:
-    from pvbench.render.robot_scene import RobotScene
+    from pvbench.render.robot.scene import RobotScene
 
     return RobotScene(config, models)
 

@@ -18,10 +18,10 @@ from pvbench.geometry.camera import LINEMOD_CAMERA
 from pvbench.geometry.raster import mask_iou, rasterize_silhouette
 from pvbench.occluders.occlusion import OcclusionSpec
 from pvbench.render import backends
-from pvbench.render import robot_model as rm
-from pvbench.render import robot_physics as rp
+from pvbench.render.robot import model as rm
+from pvbench.render.robot import physics as rp
 from pvbench.render.config import RenderConfig
-from pvbench.render.underwater import WATER_COLOUR, WaterOptics, apply_underwater
+from pvbench.render.robot.underwater import WATER_COLOUR, WaterOptics, apply_underwater
 from helpers import cli, tree_digest
 
 ENVS = ("land", "surface", "underwater")
