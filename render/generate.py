@@ -7,6 +7,10 @@
   re-run renders only the missing images (identical bytes for any image file a
   killed run left behind) and does nothing on a complete dataset. A different
   config on an existing folder is refused unless ``overwrite``.
+* One run at a time per folder: a run holds an OS file lock (``filelock``)
+  on the folder from before it is touched to the end (:func:`folder_lock`); a
+  second run on it stops at once with an error and changes nothing. The lock
+  dies with its process, so a lock file a killed run left behind blocks nothing.
 * Workers are separate processes (``spawn``), each with its own GL context;
   on OSMesa, whose pyrender path leaks, a worker is replaced after
   :data:`~pvbench.render.backends.OSMESA_RENDERS_PER_WORKER` images.
@@ -18,6 +22,8 @@ import multiprocessing as mp
 import os
 import shutil
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -86,6 +92,48 @@ class ConfigMismatch(PvbenchError):
     def __init__(self, message: str, differences: str):
         super().__init__(message)
         self.differences = differences
+
+
+#: Ending of a dataset folder's lock file, which lies beside the folder (``.<name>`` + this): inside
+#: it, the file would become part of the dataset.
+LOCK_SUFFIX = ".pvbench-render.lock"
+
+
+def lock_path(out: Path) -> Path:
+    """The lock file of dataset folder ``out`` (resolved, so every spelling of a folder shares one)."""
+    full = Path(out).resolve()
+    return full.parent / f".{full.name}{LOCK_SUFFIX}"
+
+
+@contextmanager
+def folder_lock(out: Path) -> Iterator[Path]:
+    """Hold the lock of dataset folder ``out`` (yields the lock file's path).
+
+    An OS lock (``flock``, ``LockFileEx``) on a file beside the folder: taken
+    without waiting, released on exit and, by the OS, when the process dies,
+    so a lock file left behind by a killed run does not block the next.
+
+    Raises:
+        PvbenchError: when another process holds it, or the lock file cannot be written.
+    """
+    from filelock import FileLock, Timeout
+
+    path = lock_path(out)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        lock = FileLock(str(path), timeout=0)
+        lock.acquire()
+    except Timeout:
+        raise PvbenchError(
+            f"--out {out}: another pvbench render is writing this folder (lock {path}); "
+            "wait for it to finish or choose another --out"
+        ) from None
+    except OSError as exc:
+        raise PvbenchError(f"output folder {out} cannot be written ({exc.strerror or exc})") from None
+    try:
+        yield path
+    finally:
+        lock.release()
 
 
 def prepare_folder(out: Path, identity: dict, overwrite: bool) -> bool:
@@ -159,14 +207,19 @@ def run(job: RenderJob) -> RenderSummary:
     if job.workers < 1:
         raise PvbenchError(f"--workers must be >= 1, got {job.workers}")
     info = backends.resolve(job.backend)
-    backend = info["backend"]
     models = open_models(cfg.models)
     models.resolve(",".join(cfg.objects))  # unknown names -> error listing the known ones
     from pvbench.render.scenes import check_scene
 
     check_scene(cfg, models)  # a config the scene cannot render fails before the folder is touched
+    with folder_lock(job.out):
+        return _run_locked(job, info, models)
+
+
+def _run_locked(job: RenderJob, info: dict, models: ModelSet) -> RenderSummary:
+    """:func:`run` once the folder is locked."""
+    cfg, backend, out = job.config, info["backend"], job.out
     identity = _identity(cfg, backend)
-    out = job.out
     resumed = prepare_folder(out, identity, job.overwrite)
     remove_stale_temporaries(out)
     if not resumed:
