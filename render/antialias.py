@@ -10,14 +10,9 @@ edges look like those of a multisampled image, the interior keeps its texture,
 and labels are untouched (masks come from depth, not colour).
 ``antialias="msaa"`` (the default) keeps the multisampled colour pass.
 
-Caveat (why "edges" is not the default): on llvmpipe, the single-sample
-colour pass of the same scene in a second GL context of one process came out
-one level different in one interior pixel of one image of ten (depth and masks
-identical); the multisampled pass has not shown this. Session 3 could not
-reproduce it (three contexts in one process, 60 images, llvmpipe with 0 and
-with 2 rasteriser threads, after the passes were confined to screen boxes).
-Until the cause is known, "edges" is for speed, not for byte-identical
-datasets.
+Caveat: "edges" is for speed, not for byte-identical datasets; a
+single-sample colour pass on llvmpipe was once seen one level off in one
+interior pixel between GL contexts (docs/rendering.md).
 """
 
 from __future__ import annotations

@@ -7,15 +7,11 @@ subprocess (:func:`probe`), which also reports the GL vendor, renderer and
 version that end up in the dataset manifest.
 
 * ``egl``: Mesa's llvmpipe on a CPU, the NVIDIA driver on a GPU. Does not leak.
-* ``osmesa``: Mesa's off-screen software renderer. pyrender's OSMesa path is
-  known to leak a few MB per render (DESIGN: 3.4 MB per 640x480 render). The
-  cause: PyOpenGL's ``contextdata.getContext`` returns a new pointer object on
-  every call under OSMesa and pyrender keys its shader cache on it, so each
-  render compiled and kept new shader programs. The engine makes the id
-  stable (:func:`pvbench.render.engine._stable_osmesa_context_ids`), which
-  removes the leak (measured: under 1 MB over 100 images) and makes OSMesa 4x
-  faster; workers are still recycled every :data:`OSMESA_RENDERS_PER_WORKER`
-  images as a safety net.
+* ``osmesa``: Mesa's off-screen software renderer. pyrender's OSMesa path
+  leaks shader programs unless PyOpenGL's context ids are made stable, which
+  the engine does (:func:`pvbench.render.engine._stable_osmesa_context_ids`,
+  docs/rendering.md); workers are still recycled every
+  :data:`OSMESA_RENDERS_PER_WORKER` images as a safety net.
 """
 
 from __future__ import annotations

@@ -94,6 +94,6 @@ class RenderConfig:
         d["objects"] = list(self.objects)
         for k in ("occluder_kinds", "occluders_per_target", "distance", "lights"):
             d[k] = list(d[k])
-        if d["antialias"] == "msaa":  # the default, and what folders written before the option hold
+        if d["antialias"] == "msaa":  # the default adds nothing: an msaa config hashes as one without the field
             del d["antialias"]
         return d

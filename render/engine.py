@@ -398,8 +398,8 @@ def _stable_osmesa_context_ids() -> None:
 
     On OSMesa it returns a new pointer object on every call. pyrender keys its
     shader-program cache on it, so every render compiled and kept a new shader
-    program: that is the "OSMesa leaks about 3.4 MB per render" of the DESIGN
-    notes (and most of OSMesa's slowness). The address is stable.
+    program (about 3.4 MB per 640x480 render, and most of OSMesa's slowness).
+    The address is stable.
     """
     import OpenGL.contextdata as contextdata
 

@@ -32,8 +32,8 @@ def test_png_settings_are_lossless(shape, dtype):
     assert back.dtype == a.dtype and (back == a).all()
 
 
-def test_antialias_default_keeps_the_identity_of_older_folders():
-    """Folders written before --antialias existed were multisampled: the default must not change their hash."""
+def test_default_antialias_adds_nothing_to_the_identity():
+    """The default antialiasing (msaa) adds nothing to a config's identity, so its hash is that of a config without it."""
     from pvbench.render.config import RenderConfig
 
     assert "antialias" not in RenderConfig(objects=("duck",)).identity()

@@ -49,18 +49,15 @@ def test_scene_passes_its_check_and_renders_deterministically(scene, models):
 
 
 def test_scenes_are_a_registry_and_the_cli_offers_each():
-    from pvbench.cli import build_parser
+    import argparse
+
+    from pvbench.commands.render import add_arguments
 
     assert isinstance(SCENES, Registry) and SCENES.names()[:2] == ["object", "robot"]
-    argv = sys.argv
-    try:
-        sys.argv = ["pvbench", "render"]
-        parser = build_parser()
-    finally:
-        sys.argv = argv
-    render = parser._subparsers._group_actions[0].choices["render"]
-    scene = next(a for a in render._actions if a.dest == "scene")
-    assert list(scene.choices) == SCENES.names()
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    scene = next(a for a in parser._actions if a.dest == "scene")
+    assert list(scene.choices) == SCENES.names() and scene.default == "object"
 
 
 def test_registry_and_checks_stay_cheap():
