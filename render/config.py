@@ -11,11 +11,23 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
+import numpy as np
+
 from pvbench.geometry.camera import LINEMOD_CAMERA, Camera
 from pvbench.occluders.occlusion import OcclusionSpec
 
 #: Split names and their index in the per-image seed.
 SPLITS = {"train": 0, "test": 1, "val": 2}
+
+
+def image_seed(dataset_seed: int, split: str, index: int) -> int:
+    """The per-image seed: from the dataset seed, the split and the image index.
+
+    Every draw of an image comes from it, so one worker, N workers, or a run
+    killed and resumed render the same image.
+    """
+    ss = np.random.SeedSequence([int(dataset_seed), SPLITS[split], int(index)])
+    return int(ss.generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
 @dataclass(frozen=True)
@@ -44,7 +56,7 @@ class RenderConfig:
         depth_scale: millimetres per depth unit in the PNG.
         tolerance: a target is kept only when its measured occlusion is within this of the request.
         seed: dataset seed.
-        scene: ``"object"`` (pyrender) or ``"robot"`` (MuJoCo, :mod:`pvbench.render.robot_scene`).
+        scene: ``"object"`` (pyrender) or ``"robot"`` (MuJoCo, :mod:`pvbench.render.robot.scene`).
         env: the robot scene's environment: ``"land"``, ``"surface"`` or ``"underwater"``
             (ignored by the object scene).
         models: BOP models folder, or None for the bundled models.
@@ -82,6 +94,6 @@ class RenderConfig:
         d["objects"] = list(self.objects)
         for k in ("occluder_kinds", "occluders_per_target", "distance", "lights"):
             d[k] = list(d[k])
-        if d["antialias"] == "msaa":  # the default, and what folders written before the option hold
+        if d["antialias"] == "msaa":  # the default adds nothing: an msaa config hashes as one without the field
             del d["antialias"]
         return d
