@@ -38,7 +38,6 @@ METRICS: list[tuple[str, str, str]] = [
     ("add_pass", "ADD(-S) (< 0.1 d)", "add"),
     ("cm5deg_pass", "5 cm 5 deg", "cm5deg"),
 ]
-METHOD_ORDER = ["oracle", "pvnet", "pvnet-vc", "cos-pvnet"]
 OCCLUSION_BINS = [0.0, 0.1, 0.3, 0.5, 0.7, 1.0001]
 BOOTSTRAP = 2000
 
@@ -87,9 +86,17 @@ def mcnemar(a: np.ndarray, b: np.ndarray) -> tuple[int, int, float]:
     return n10, n01, p
 
 
+def method_order() -> list[str]:
+    """The oracle, then the registered variants in registration order."""
+    from pvbench.pvnet.registry import VARIANTS
+
+    return ["oracle", *VARIANTS.names()]
+
+
 def _methods(df: pd.DataFrame) -> list[str]:
     found = sorted(df["method"].unique())
-    return [m for m in METHOD_ORDER if m in found] + [m for m in found if m not in METHOD_ORDER]
+    order = method_order()
+    return [m for m in order if m in found] + [m for m in found if m not in order]
 
 
 def _objects(df: pd.DataFrame) -> list[str]:

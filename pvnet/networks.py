@@ -1,6 +1,4 @@
-"""The three registered networks: ``pvnet``, ``pvnet-vc`` and ``cos-pvnet``.
-
-All three are one encoder-decoder, :class:`VotingNet`:
+"""The network of every variant: one encoder-decoder, :class:`VotingNet`.
 
     image (B, in_channels, H, W)
       -> ResNet18Encoder (output stride 8)          pvbench.pvnet.resnet
@@ -23,28 +21,8 @@ All three are one encoder-decoder, :class:`VotingNet`:
 
 The output channel layout of the head conv is ``[seg | vertex | conf]``.
 
-Variants (configs of every one: ``num_keypoints`` 9, ``width`` 1.0,
-``num_classes`` 1, ``in_channels`` 3, ``backbone_weights`` None):
-
-``pvnet``
-    PVNet (Peng et al., CVPR 2019), as described in sec. III.A of the
-    spherical-robot paper: ``2 + 2K`` output channels for one object.
-``pvnet-vc``
-    Spherical-robot paper, sec. III.A: the same network whose last 1x1 conv has
-    ``K`` more channels, the confidence of each pixel's vector; sigmoid, so
-    ``conf`` is in (0, 1) like its label ``I_e = (2/pi) arctan(...)`` in (0, 1].
-    The paper's training (sec. V.A) starts from a trained PVNet and updates
-    only the last layer, which is ``model.head``.
-``cos-pvnet``
-    CoS-PVNet (Yong et al., Electronics 2024), sec. 3.2-3.3: the weight
-    self-learning module replaces PVNet's bottleneck conv on the skip path and
-    the global attention module refines the full-resolution decoder features
-    before the head (see :mod:`pvbench.pvnet.cos_modules` for every choice).
-    ``conf`` is the pixel weight whose label is ``cos(v_hat, v)`` in [-1, 1], so
-    the activation is tanh, which spans that range: a sigmoid could never
-    predict the negative cosines of vectors pointing away from the keypoint
-    and would push saturated logits for them. Extra options: ``wsl_rates``
-    (6, 12, 18), ``gam_dilation`` 2, ``gam_reduction`` 4.
+The variants built from it (and their options) are registered in
+:mod:`pvbench.pvnet.variants`.
 
 Inputs are images normalised as the data pipeline decides (ImageNet mean/std
 when using ImageNet ResNet-18 weights); ``H`` and ``W`` must be divisible by 8.
@@ -60,9 +38,8 @@ Example:
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 from typing import Any, Literal
 
@@ -71,10 +48,7 @@ from torch import Tensor, nn
 
 from pvbench.errors import PvbenchError
 
-from .cos_modules import DEFAULT_WSL_RATES, GlobalAttention, WeightSelfLearning
 from .decoder import PVNetDecoder, pvnet_bottleneck
-from .losses import cos_weight_term, vc_confidence_term
-from .registry import register_variant
 from .resnet import ResNet18Encoder, load_backbone_weights, scaled_channels
 
 __all__ = ["ConfActivation", "NetConfig", "OUTPUT_STRIDE", "VotingNet"]
@@ -224,31 +198,3 @@ class VotingNet(nn.Module):
         y = self.decoder(self.bottleneck(f.out), f.s8, f.s4, f.s2, image)
         return self._split(self.head(self.refine(y)).contiguous())
 
-
-@register_variant("pvnet")
-def pvnet(**cfg: Any) -> VotingNet:
-    """PVNet: segmentation logits and keypoint vector fields."""
-    return VotingNet(NetConfig.from_kwargs(cfg))
-
-
-@register_variant("pvnet-vc", extra_loss=vc_confidence_term)
-def pvnet_vc(**cfg: Any) -> VotingNet:
-    """PVNet with a per-keypoint vector-confidence head (sigmoid, in (0, 1))."""
-    return VotingNet(NetConfig.from_kwargs(cfg), conf_activation="sigmoid")
-
-
-@register_variant("cos-pvnet", extra_loss=cos_weight_term)
-def cos_pvnet(
-    *,
-    wsl_rates: Sequence[int] = DEFAULT_WSL_RATES,
-    gam_dilation: int = 2,
-    gam_reduction: int = 4,
-    **cfg: Any,
-) -> VotingNet:
-    """CoS-PVNet: weight self-learning, global attention, pixel-weight head (tanh, in (-1, 1))."""
-    return VotingNet(
-        NetConfig.from_kwargs(cfg),
-        conf_activation="tanh",
-        bottleneck=partial(WeightSelfLearning, rates=tuple(wsl_rates)),
-        refine=partial(GlobalAttention, dilation=gam_dilation, reduction=gam_reduction),
-    )

@@ -11,9 +11,9 @@ controlled, seeded way:
   without replacement, the same pixels for all keypoints) get uniformly random
   unit vectors instead.
 
-For ``pvnet-vc`` and ``cos-pvnet`` the oracle's ``conf`` is the training label
-of the degraded field (:func:`pvbench.pvnet.losses.vc_confidence_label`,
-:func:`~pvbench.pvnet.losses.cos_weight_label`), i.e. a perfect confidence head.
+For a variant whose pixel filter reads ``conf`` (``pvnet-vc``, ``cos-pvnet``)
+the oracle's ``conf`` is the variant's training label of the degraded field
+(its registry entry's ``oracle_conf``), i.e. a perfect confidence head.
 
 Pixel ``(row i, col j)`` is at ``(x, y) = (j, i)`` (pixel centres at integer
 coordinates, OpenCV). A pixel exactly on a keypoint gets a zero vector for it
@@ -40,8 +40,10 @@ from torch import Tensor
 from pvbench.errors import PvbenchError
 from pvbench.geometry.camera import project_points
 
+from .filters import get_pixel_filter
 from .pnp import PnPConfig, PoseEstimate, estimate_pose_from_outputs
-from .voting import VotingConfig, get_pixel_filter
+from .registry import VARIANTS, OracleConf
+from .voting import VotingConfig
 
 __all__ = ["OracleField", "OracleResult", "gt_vector_field", "oracle_outputs", "run_oracle"]
 
@@ -150,26 +152,27 @@ def oracle_outputs(field: OracleField, variant: str = "pvnet") -> dict[str, Tens
     """Network-style outputs of one image (batch of 1) from an oracle field.
 
     Returns ``{"seg": (1, 2, H, W), "vertex": (1, 2K, H, W)}`` plus, for a
-    variant whose filter reads ``conf``, ``"conf": (1, K, H, W)``: the variant's
-    training label computed from the degraded and the true field.
+    variant whose pixel filter reads ``conf``, ``"conf": (1, K, H, W)``: the
+    variant's ``oracle_conf`` label computed from the degraded and the true
+    field. ``variant`` is a variant name (or the name of a filter that does not
+    read ``conf``).
     """
     flt = get_pixel_filter(variant)
     logit = torch.where(field.mask, 10.0, -10.0).to(torch.float32)
     out = {"seg": torch.stack([-logit, logit]).unsqueeze(0), "vertex": field.vertex.unsqueeze(0)}
     if flt.needs_conf:
-        from . import losses  # lazy: only the confidence variants need it
-
+        label = _confidence_label(variant)
         pred, true = field.vertex.unsqueeze(0), field.true_vertex.unsqueeze(0)
-        if flt.name == "pvnet-vc":
-            h, w = field.mask.shape
-            grid = losses.pixel_grid(h, w, device=field.vertex.device)
-            conf = losses.vc_confidence_label(pred, true, grid, field.keypoints_2d.to(torch.float32).unsqueeze(0))
-        elif flt.name == "cos-pvnet":
-            conf = losses.cos_weight_label(pred, true)
-        else:
-            raise PvbenchError(f"the oracle has no confidence label for variant '{flt.name}'")
-        out["conf"] = conf.to(torch.float32)
+        out["conf"] = label(pred, true, field.keypoints_2d.to(torch.float32).unsqueeze(0)).to(torch.float32)
     return out
+
+
+def _confidence_label(variant: str) -> OracleConf:
+    """The oracle's confidence label of ``variant`` (its registry entry's ``oracle_conf``)."""
+    entry = VARIANTS.get(variant) if variant in VARIANTS else None
+    if entry is None or entry.oracle_conf is None:
+        raise PvbenchError(f"the oracle has no confidence label for variant '{variant}'")
+    return entry.oracle_conf
 
 
 @dataclass(frozen=True)

@@ -54,7 +54,8 @@ from torch import Tensor
 
 from pvbench.errors import PvbenchError
 
-from .voting import KeypointVotes, VotingConfig, get_pixel_filter, vote_keypoints
+from .filters import get_pixel_filter
+from .voting import KeypointVotes, VotingConfig, vote_keypoints
 
 __all__ = [
     "PnPConfig",
@@ -450,7 +451,8 @@ def estimate_pose_from_outputs(
             ``cos-pvnet``, ``conf`` ``([1,] K, H, W)``.
         keypoints_3d: ``(K, 3)`` model keypoints (metres), in the network's order.
         K_cam: ``(3, 3)`` intrinsics of the image the outputs are in.
-        variant: pixel filter name (:data:`pvbench.pvnet.voting.PIXEL_FILTERS`).
+        variant: a variant name (it votes with its pixel filter) or a pixel filter name
+            (:data:`pvbench.pvnet.filters.PIXEL_FILTERS`).
         voting_config, pnp_config: settings.
         method: PnP method.
         generator: voting's random source.

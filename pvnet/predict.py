@@ -29,7 +29,8 @@ from pvbench.geometry.camera import Camera
 from .checkpoint import CheckpointMeta, load_model
 from .data import prepare_input
 from .pnp import PnPConfig, solve_pnp
-from .voting import VotingConfig, get_pixel_filter, vote_keypoints
+from .filters import get_pixel_filter
+from .voting import VotingConfig, vote_keypoints
 
 
 @dataclass

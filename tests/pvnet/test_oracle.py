@@ -11,7 +11,8 @@ import torch
 from pvbench.errors import PvbenchError
 from pvbench.geometry.camera import LINEMOD_CAMERA, project_points
 from pvbench.pvnet.oracle import gt_vector_field, oracle_outputs, run_oracle
-from pvbench.pvnet.voting import PIXEL_FILTERS
+from pvbench.pvnet.filters import get_pixel_filter
+from pvbench.pvnet.registry import VARIANTS
 from helpers import KEYPOINTS_3D as X, T_TRUE
 
 K = LINEMOD_CAMERA.K
@@ -101,13 +102,13 @@ def test_field_arguments_are_checked(mask):
         gt_vector_field(mask[0], kp)
 
 
-@pytest.mark.parametrize("variant", sorted(PIXEL_FILTERS))
+@pytest.mark.parametrize("variant", VARIANTS.names())
 def test_outputs_look_like_a_network_s(mask, variant):
     field = gt_vector_field(mask, project_points(K, T_TRUE, X), angular_noise_deg=2.0, generator=gen(0))
     out = oracle_outputs(field, variant)
     assert out["seg"].shape == (1, 2, H, W) and out["vertex"].shape == (1, 18, H, W)
     assert torch.equal(out["seg"][0].argmax(0) == 1, mask)
-    if PIXEL_FILTERS[variant].needs_conf:
+    if get_pixel_filter(variant).needs_conf:
         conf = out["conf"]
         assert conf.shape == (1, 9, H, W)
         inside = conf[0][:, mask]
@@ -116,7 +117,7 @@ def test_outputs_look_like_a_network_s(mask, variant):
         assert "conf" not in out
 
 
-@pytest.mark.parametrize("variant", sorted(PIXEL_FILTERS))
+@pytest.mark.parametrize("variant", VARIANTS.names())
 def test_perfect_oracle_recovers_keypoints_and_pose(mask, variant):
     res = run_oracle(mask, X, T_TRUE, K, generator=gen(0), variant=variant)
     kp = project_points(K, T_TRUE, X)

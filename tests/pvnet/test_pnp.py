@@ -12,6 +12,7 @@ from pvbench.geometry.camera import LINEMOD_CAMERA, project_points
 from pvbench.geometry.transforms import make_transform
 from pvbench.pvnet.oracle import gt_vector_field, oracle_outputs
 from pvbench.pvnet.pnp import PnPConfig, estimate_pose_from_outputs, solve_pnp, solve_pose
+from pvbench.pvnet.registry import VARIANTS
 from pvbench.pvnet.voting import VotingConfig, vote_keypoints
 from helpers import KEYPOINTS_3D as X, T_TRUE
 
@@ -231,7 +232,7 @@ def test_estimate_pose_from_outputs_glue():
     mask = _object_mask()
     field = gt_vector_field(mask, true_uv(), angular_noise_deg=1.0, outlier_fraction=0.2,
                             generator=torch.Generator().manual_seed(1))
-    for variant in ("pvnet", "pvnet-vc", "cos-pvnet"):
+    for variant in VARIANTS.names():
         out = oracle_outputs(field, variant)
         est = estimate_pose_from_outputs(out, X, K, variant=variant, generator=torch.Generator().manual_seed(2))
         assert est.ok, est.pose.reason

@@ -10,14 +10,10 @@ import torch
 
 from pvbench.errors import PvbenchError
 from pvbench.pvnet.oracle import gt_vector_field, oracle_outputs
-from pvbench.pvnet.voting import (
-    PIXEL_FILTERS,
-    VotingConfig,
-    _weighted_cov,
-    get_pixel_filter,
-    register_pixel_filter,
-    vote_keypoints,
-)
+from pvbench.pvnet.filters import PIXEL_FILTERS, get_pixel_filter, register_pixel_filter
+from pvbench.pvnet.refine import weighted_cov
+from pvbench.pvnet.registry import VARIANTS, get_variant
+from pvbench.pvnet.voting import VotingConfig, vote_keypoints
 
 H, W = 96, 128
 # an ellipse-like blob; keypoints inside, on the border and outside (like FPS keypoints of an occluded object)
@@ -57,7 +53,7 @@ def mask() -> torch.Tensor:
 # ----------------------------------------------------------------------------- accuracy
 
 
-@pytest.mark.parametrize("variant", sorted(PIXEL_FILTERS))
+@pytest.mark.parametrize("variant", VARIANTS.names())
 def test_perfect_field_gives_true_keypoints(mask, variant):
     field = gt_vector_field(mask, KP)
     vertex, conf = variant_inputs(field, variant)
@@ -149,7 +145,7 @@ def test_stopping_rule_uses_more_rounds_on_hard_fields(mask):
 @pytest.mark.gpu
 def test_cpu_and_cuda_agree(mask):
     field = gt_vector_field(mask, KP, angular_noise_deg=1.0, outlier_fraction=0.3, generator=gen(12))
-    for variant in sorted(PIXEL_FILTERS):
+    for variant in VARIANTS.names():
         vertex, conf = variant_inputs(field, variant)
         cpu = vote_keypoints(mask, vertex, conf, VotingConfig(), gen(13), variant=variant)
         gpu = vote_keypoints(
@@ -249,13 +245,16 @@ def test_config_from_kwargs_names_unknown_keys():
 # ----------------------------------------------------------------------------- variant filters
 
 
-def test_registry_holds_the_variants():
-    assert {"pvnet", "pvnet-vc", "cos-pvnet"} <= set(PIXEL_FILTERS)
-    assert not get_pixel_filter("pvnet").needs_conf
+def test_filters_are_registered_and_variants_name_theirs():
+    assert PIXEL_FILTERS.names()[:3] == ["plain", "pvnet-vc", "cos-pvnet"]
+    assert not get_pixel_filter("plain").needs_conf
     assert get_pixel_filter("pvnet-vc").needs_conf and not get_pixel_filter("pvnet-vc").distance_filter
     assert get_pixel_filter("cos-pvnet").needs_conf and get_pixel_filter("cos-pvnet").distance_filter
+    for name in VARIANTS.names():  # a variant name gives the filter its entry names
+        assert get_pixel_filter(name) is PIXEL_FILTERS.get(get_variant(name).pixel_filter)
+    assert get_pixel_filter("pvnet").name == "plain"
     with pytest.raises(PvbenchError, match="already registered"):
-        register_pixel_filter("pvnet", needs_conf=False)(lambda conf, cfg: None)
+        register_pixel_filter("plain", needs_conf=False)(lambda conf, cfg: None)
 
 
 def _corrupted_field(mask, fraction: float, seed: int):
@@ -325,13 +324,13 @@ def test_weighted_cov_is_count_weighted_around_the_mean():
     hyps = torch.tensor([[[0.0, 0.0], [2.0, 0.0], [0.0, 4.0], [100.0, 100.0]]])
     scores = torch.tensor([[10.0, 10.0, 20.0, 4.0]])  # the last one: under half the best, left out
     mean = torch.tensor([[1.0, 1.0]], dtype=torch.float64)
-    cov, hyp_mean = _weighted_cov(hyps, scores, mean, 0.5)
+    cov, hyp_mean = weighted_cov(hyps, scores, mean, 0.5)
     w = np.array([10.0, 10.0, 20.0]) / 40.0
     h = hyps[0, :3].double().numpy()
     d = h - [1.0, 1.0]
     assert np.allclose(cov[0].numpy(), (w[:, None, None] * d[:, :, None] * d[:, None, :]).sum(0))
     assert np.allclose(hyp_mean[0].numpy(), (w[:, None] * h).sum(0))
-    cov0, _ = _weighted_cov(hyps, scores, mean, 0.0)  # ratio 0: every positive score counts
+    cov0, _ = weighted_cov(hyps, scores, mean, 0.0)  # ratio 0: every positive score counts
     assert float(cov0[0, 0, 0]) > 100 * float(cov[0, 0, 0])
 
 
