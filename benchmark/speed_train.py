@@ -11,7 +11,7 @@ average before and after is reported with them):
   width, batch 32 / 20) runs with a batch of ``--paper-batch`` (2) and says so:
   a full batch takes minutes per step there.
   Two reference rows follow: ``pvnet`` at 128x128, full and half width,
-  batch 8 (the configurations the issue quotes: about 14 and 44 images/s on
+  batch 8 (reference configurations: about 14 and 44 images/s on
   2 cores).
 * **data**: samples/s of the data pipeline (decode once, then resize /
   augment / normalise, in one process) for each profile, on a small
@@ -217,12 +217,12 @@ def run(args: argparse.Namespace) -> int:
             print(f"| {p.name} | {variant} | {p.crop[0]}x{p.crop[1]} | {p.width:g} | {batch}{note} | {r['precision']} | "
                   f"{r['images_per_s']:.1f} | {r['images_per_s_best']:.1f} |", flush=True)
 
-    if not args.quick:  # the issue's reference points: PVNet at 128x128, full and half width, batch 8
+    if not args.quick:  # reference points: PVNet at 128x128, full and half width, batch 8
         import dataclasses
 
         for width in (1.0, 0.5):
             ref = dataclasses.replace(get_profile("tiny"), name="reference", crop=(128, 128), width=width,
-                                      batch_size=8, amp="none", per_variant=())
+                                      batch_size=8, amp="none")
             r = measure_train("pvnet", ref, device, steps, 8)
             results["train"].append(r)
             print(f"| (reference) | pvnet | 128x128 | {width:g} | 8 | fp32 | {r['images_per_s']:.1f} | "

@@ -10,6 +10,9 @@ from torch import nn
 
 from pvbench.errors import PvbenchError
 from pvbench.pvnet.losses import pixel_grid, total_loss
+from pvbench.pvnet.filters import PIXEL_FILTERS
+from pvbench.pvnet.profiles import PROFILES
+from pvbench.pvnet.registry import VARIANTS as VARIANT_REGISTRY
 from pvbench.pvnet.registry import create_model, get_variant, list_variants, register_variant
 from pvbench.pvnet.resnet import ResNet18Encoder, load_backbone_weights
 
@@ -140,10 +143,32 @@ def test_duplicate_registration_refused() -> None:
 
 
 def test_builtin_variants_and_extra_losses() -> None:
-    assert {"pvnet", "pvnet-vc", "cos-pvnet"} <= set(VARIANTS)
+    assert VARIANT_REGISTRY.names()[:3] == ["pvnet", "pvnet-vc", "cos-pvnet"]  # the tables' order
     assert get_variant("pvnet").extra_loss is None
     assert get_variant("pvnet-vc").extra_loss is not None
     assert get_variant("cos-pvnet").extra_loss is not None
+
+
+@pytest.mark.parametrize("name", VARIANTS)
+def test_every_entry_names_a_filter_and_labels_what_it_reads(name: str) -> None:
+    entry = get_variant(name)
+    flt = PIXEL_FILTERS.get(entry.pixel_filter)
+    assert (entry.oracle_conf is not None) == flt.needs_conf  # the oracle can feed the filter
+    assert (entry.extra_loss is not None) == (create_model(name, **SMALL).conf_range is not None)
+    assert set(entry.profiles) <= set(PROFILES)
+
+
+def test_register_variant_checks_the_filter_and_unregisters() -> None:
+    with pytest.raises(PvbenchError, match="unknown pixel filter 'nope'"):
+        register_variant("x-net", pixel_filter="nope")
+    register_variant("x-net", profiles={"tiny": {"batch_size": 2}})(lambda **cfg: nn.Identity())
+    try:
+        assert VARIANT_REGISTRY.names()[-1] == "x-net" and get_variant("x-net").pixel_filter == "plain"
+        assert get_variant("x-net").profile_options("tiny") == {"batch_size": 2}
+        assert get_variant("x-net").profile_options("cpu") == {}
+    finally:
+        VARIANT_REGISTRY.unregister("x-net")
+    assert "x-net" not in VARIANT_REGISTRY
 
 
 @pytest.mark.parametrize("name", VARIANTS)

@@ -27,7 +27,8 @@ from pvbench.pvnet.checkpoint import (
     save_checkpoint,
 )
 from pvbench.pvnet.data import prepare_input
-from pvbench.pvnet.registry import create_model, list_variants
+from pvbench.pvnet.profiles import PROFILES, Profile
+from pvbench.pvnet.registry import create_model, get_variant, list_variants
 from pvbench.pvnet.resnet import ResNet18Encoder
 from pvbench.pvnet.train import (
     TrainOptions,
@@ -80,7 +81,7 @@ def test_tiny_profile_lowers_the_loss(variant: str, data: Path, tmp_path: Path) 
     end = sum(r["total"] for r in log[-10:]) / 10
     assert end < 0.6 * start, f"{variant}: loss {start:.3f} -> {end:.3f}"
     assert all(math.isfinite(r["total"]) and r["images_per_s"] > 0 for r in log)
-    expected_terms = {"total", "vec", "sem"} | ({"e"} if variant != "pvnet" else set())
+    expected_terms = {"total", "vec", "sem"} | ({"e"} if get_variant(variant).extra_loss is not None else set())
     assert expected_terms <= set(log[0])
     desc = json.loads((out / MODEL_JSON).read_text())
     assert desc["variant"] == variant and desc["object"] == "duck" and desc["object_id"] == DUCK
@@ -347,6 +348,31 @@ def test_paper_profile_follows_the_papers() -> None:
     assert get_profile("cpu").with_overrides(epochs=3).steps is None
     with pytest.raises(PvbenchError, match="unknown profile settings"):
         tiny.with_overrides(colour="red")
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("profile", PROFILES.names())
+def test_a_variant_s_profile_settings_come_from_its_entry(variant: str, profile: str) -> None:
+    base = get_profile(profile)
+    options = get_variant(variant).profile_options(profile)
+    applied = base.for_variant(variant)
+    assert applied == (base.with_overrides(**options) if options else base)
+    if "model_options" in options:
+        assert dict(applied.model_options) == dict(options["model_options"])
+
+
+def test_cos_pvnet_s_dilations_per_profile() -> None:
+    rates = {p: dict(get_profile(p).for_variant("cos-pvnet").model_options).get("wsl_rates") for p in PROFILES}
+    assert rates == {"tiny": (1, 2, 3), "cpu": (1, 2, 4), "paper": None}
+
+
+def test_profiles_registry() -> None:
+    assert PROFILES.names()[:3] == ["tiny", "cpu", "paper"]
+    with pytest.raises(PvbenchError, match="already registered"):
+        train_mod.register_profile(get_profile("tiny"))
+    p = Profile(name="x", description="", input_scale=0.25, crop=(32, 32), width=0.25, batch_size=2,
+                epochs=None, steps=1, lr=1e-3, model_options={"wsl_rates": (1, 2)})
+    assert p.model_options == (("wsl_rates", (1, 2)),)  # a mapping is kept as pairs
 
 
 def test_several_objects_in_one_model(models, tmp_path: Path) -> None:

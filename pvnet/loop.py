@@ -1,0 +1,166 @@
+"""The optimisation loop of a run: batches, steps, the step log and the checkpoints.
+
+:class:`TrainingLoop` runs optimiser steps from a start step to
+``total_steps`` (see :func:`pvbench.pvnet.train.train` for the set-up),
+writing one record per step to ``train_log.jsonl``
+(:mod:`pvbench.pvnet.records`) and calling ``save(step)`` when a checkpoint is
+due, and on an interrupt between two updates.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+from torch.utils.data import DataLoader, default_collate
+
+from pvbench.errors import PvbenchError
+from pvbench.progress import Progress
+
+from .data import PoseDataset, batch_vector_field
+from .determinism import epoch_batches
+from .device import resolve_amp
+from .losses import total_loss
+from .profiles import Profile
+from .records import LOSS_TERMS
+from .schedule import e_weight_at, learning_rate
+from .strategies import set_train_mode
+
+__all__ = ["LoopSettings", "TrainingLoop"]
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """What the optimisation loop needs besides the model, the optimizer and the data.
+
+    Attributes:
+        variant: registry name (its loss).
+        profile: the run's profile (schedules, precision, data-loading workers).
+        device: where it trains.
+        seed: seed of the data order.
+        batch_size: images per step.
+        steps_per_epoch, total_steps: lengths in optimiser steps.
+        checkpoint_every: save every this many steps (0: only at the end).
+        loss_options: options of the variant's extra loss.
+        loss_weights: ``{"l_vec", "l_sem", "l_e"}`` before the ``l_e`` ramp.
+        trainable: the modules trained (``None``: every one).
+        log_path: ``train_log.jsonl``.
+        title: the progress bar's title.
+        progress: as :attr:`TrainOptions.progress`.
+    """
+
+    variant: str
+    profile: Profile
+    device: torch.device
+    seed: int
+    batch_size: int
+    steps_per_epoch: int
+    total_steps: int
+    checkpoint_every: int
+    loss_options: Mapping[str, Any]
+    loss_weights: Mapping[str, float]
+    trainable: tuple[str, ...] | None
+    log_path: Path
+    title: str
+    progress: bool | None = None
+
+
+
+class TrainingLoop:
+    """The optimisation loop: batches, steps, the log and the checkpoints."""
+
+    def __init__(self, settings: LoopSettings, model: nn.Module, optimizer: torch.optim.Optimizer,
+                 dataset: PoseDataset) -> None:
+        self.s, self.model, self.optimizer, self.dataset = settings, model, optimizer, dataset
+        self.use_bf16 = resolve_amp(settings.profile.amp, settings.device)
+        self.step = 0
+
+    def _batches(self, start: int) -> Iterator[tuple[int, dict[str, Tensor]]]:
+        s = self.s
+        step = start
+        while step < s.total_steps:
+            epoch, offset = divmod(step, s.steps_per_epoch)
+            self.dataset.set_epoch(epoch)
+            batches = epoch_batches(len(self.dataset), s.batch_size, s.seed, epoch)[offset:]
+            batches = batches[: s.total_steps - step]
+            loader = DataLoader(self.dataset, batch_sampler=batches, num_workers=s.profile.num_workers,
+                                collate_fn=default_collate, pin_memory=s.device.type == "cuda")
+            for batch in loader:
+                yield epoch, batch
+                step += 1
+
+    def _step(self, batch: Mapping[str, Tensor], step: int) -> dict[str, float]:
+        """One optimiser step; the loss terms and the learning rate."""
+        s = self.s
+        dev, nb = s.device, s.device.type == "cuda"
+        image = batch["image"].to(dev, non_blocking=nb)
+        mask = batch["mask"].to(dev, non_blocking=nb)
+        kps = batch["keypoints_2d"].to(dev, non_blocking=nb)
+        labels = {"mask": mask, "vertex": batch_vector_field(mask, kps, self.dataset.num_classes), "keypoints_2d": kps}
+        lr = learning_rate(s.profile, step, s.steps_per_epoch, s.total_steps)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        set_train_mode(self.model, s.trainable)
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.use_bf16):
+            outputs = self.model(image)
+        outputs = {k: v.float() for k, v in outputs.items()}
+        weights = e_weight_at(s.loss_weights, s.profile, step, s.total_steps)
+        terms = total_loss(s.variant, outputs, labels, weights, **s.loss_options)
+        loss = terms["total"]
+        if not torch.isfinite(loss):
+            raise PvbenchError(f"the loss is not finite at step {step + 1} ({float(loss)}); try a lower --lr")
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        return {k: float(v.detach()) for k, v in terms.items()} | {"lr": lr}
+
+    def _due(self) -> bool:
+        """Whether a checkpoint is due after the current step."""
+        every = self.s.checkpoint_every
+        return self.step == self.s.total_steps or bool(every and self.step % every == 0)
+
+    def run(self, start: int, save: Callable[[int], None]) -> int:
+        """Train from step ``start`` to the end, saving with ``save(step)``; returns the number of images seen."""
+        self.step = start
+        progress = Progress(self.s.total_steps, self.s.title, unit="step", initial=start, enabled=self.s.progress)
+        smooth: dict[str, float] = {}
+        images = 0
+        t_prev = time.perf_counter()
+        t0 = t_prev
+        in_update = False
+        try:
+            with open(self.s.log_path, "a") as log:
+                for epoch, batch in self._batches(start):
+                    in_update = True
+                    values = self._step(batch, self.step)
+                    self.step += 1
+                    in_update = False
+                    now = time.perf_counter()
+                    n = int(batch["image"].shape[0])
+                    images += n
+                    ips = n / max(now - t_prev, 1e-9)
+                    t_prev = now
+                    losses = {k: values[k] for k in LOSS_TERMS if k in values}
+                    record = {"step": self.step, "epoch": epoch, "lr": values["lr"], **losses,
+                              "images_per_s": round(ips, 3), "time_s": round(now - t0, 3)}
+                    log.write(json.dumps(record) + "\n")
+                    log.flush()
+                    smooth = {k: v if k not in smooth else 0.9 * smooth[k] + 0.1 * v
+                              for k, v in (losses | {"img/s": ips}).items()}
+                    progress.update(1, " ".join(f"{k} {v:.3f}" for k, v in smooth.items() if k != "img/s")
+                                    + f" {smooth['img/s']:.0f} img/s")
+                    if self._due():
+                        save(self.step)
+        except KeyboardInterrupt:
+            progress.close()
+            if not in_update and self.step > start:
+                save(self.step)  # between two updates: a consistent state to --resume from
+            raise
+        progress.close()
+        return images

@@ -1,0 +1,270 @@
+r"""Training profiles: named, frozen sets of training settings.
+
+:data:`PROFILES` holds the registered :class:`Profile` entries; every field
+can be overridden for one run (``--epochs``, ``--steps``, ``--batch-size``,
+``--lr``, ``--width`` ...), and a variant sets its own fields per profile (its
+registry entry's ``profiles``, applied by :meth:`Profile.for_variant`).
+
+========= ======= ======= ===== ===== ======================= ============== ============
+profile   scale   crop    width batch length                  lr (Adam)      schedule
+========= ======= ======= ===== ===== ======================= ============== ============
+``tiny``  0.25    64x64   0.25  8     200 steps               5e-3           warm-up 10, cosine
+``cpu``   0.5     96x96   0.5   16    7500 steps              2e-3           warm-up 50, cosine
+``paper`` 1.0     480x640 1.0   32/20 200/100 epochs          1e-3           x0.5 / 20 epochs
+========= ======= ======= ===== ===== ======================= ============== ============
+
+``paper`` follows the papers: full width, full 640x480 images (the crop *is*
+the image, so only rotation / rescale / translation change it); batch 32 and
+200 epochs for ``pvnet`` and ``pvnet-vc`` (spherical-robot paper, sec. V.A),
+batch 20 and 100 epochs for ``cos-pvnet`` (CoS-PVNet, sec. 4.1.2), Adam with
+initial lr 1e-3 (CoS-PVNet; the spherical-robot paper gives 5e-3 only for its
+last-layer training, :mod:`pvbench.pvnet.strategies`), halved every 20 epochs
+(spherical-robot paper; CoS-PVNet gives no schedule, so it gets the same one).
+Augmentation as CoS-PVNet (:class:`~pvbench.pvnet.data.AugmentConfig`).
+Neither paper uses weight decay or mixed precision; ``--amp bf16`` is available.
+
+``tiny`` and ``cpu`` are ours: a fixed number of steps, not epochs, so their
+time does not grow with the dataset, and bf16 autocast where the CPU computes
+it natively (``amp="auto"``: AVX512-BF16 / AMX, about 2x faster training than
+fp32 here; fp32 elsewhere). ``tiny`` is the CI run (seconds per variant).
+``cpu`` is a real run, the same steps for every variant so they compare:
+about 67 images/s for ``pvnet`` (24 min) and 72 for ``cos-pvnet`` (22 min)
+on these 2 cores (docs/results.md). With so few steps a short linear warm-up and a cosine decay
+to 2% of the initial lr replace the papers' step schedule, which assumes
+100-200 epochs, and the initial lr is higher (2e-3; ``tiny`` 5e-3): at 1e-3
+the segmentation of a 1,500-step run stayed too weak to survive evaluation.
+``cpu`` uses scale 0.5 rather than 0.25: LINEMOD-sized objects (~90 px at
+640x480) would be ~22 px at 0.25, under three cells of the stride-8 features.
+
+Crops much smaller than the paper's images change two things, set per profile:
+CoS-PVNet's weight self-learning dilations (set by the variant,
+:mod:`pvbench.pvnet.variants`), and the losses (``loss_scale``, default
+``"channel-mean"``): ``lambda_vec = 1 / (2K)`` and ``lambda_e = 1 / K``, so the
+vector and confidence terms are means over their channels, as PVNet's
+reference implementation computes its vector loss. Neither paper gives
+coefficients; with the plain sums (every lambda 1, ``loss_scale="sum"``) the
+18 vector channels drown the segmentation term, and a short run's CoS-PVNet
+predicts no object pixel at all.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from pvbench.errors import PvbenchError
+from pvbench.registry import Registry
+
+from .data import AugmentConfig, InputSpec
+
+__all__ = [
+    "AMP_MODES",
+    "LOSS_SCALES",
+    "LR_SCHEDULES",
+    "PROFILES",
+    "Profile",
+    "get_profile",
+    "list_profiles",
+    "register_profile",
+]
+
+AMP_MODES = ("none", "bf16", "auto")
+LOSS_SCALES = ("channel-mean", "sum")
+LR_SCHEDULES = ("step", "cosine", "constant")
+#: Fields that do not change what is trained (left out of :meth:`Profile.to_dict`).
+_NOT_TRAINING = ("description", "source", "num_workers", "cache_images", "checkpoint_every")
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A named set of training settings.
+
+    Attributes:
+        name: registry name.
+        description: one line.
+        input_scale: images are resized by this (see :mod:`pvbench.pvnet.data`).
+        crop: training crop ``(h, w)`` in pixels at the input scale.
+        width: network channel multiplier (1.0 = ResNet-18).
+        batch_size: images per step.
+        epochs: length in epochs, or None when ``steps`` is set.
+        steps: length in optimiser steps, or None when ``epochs`` is set.
+        lr: initial Adam learning rate.
+        weight_decay: Adam's (L2) weight decay.
+        lr_schedule: ``"step"`` (x ``lr_gamma`` every ``lr_step_epochs``),
+            ``"cosine"`` (to ``lr_final_factor`` x lr at the end) or ``"constant"``.
+        lr_step_epochs, lr_gamma: the step schedule.
+        lr_final_factor: the cosine schedule's final factor.
+        warmup_steps: linear warm-up from lr / warmup_steps.
+        augment: :class:`~pvbench.pvnet.data.AugmentConfig`.
+        amp: ``"none"`` (fp32), ``"bf16"`` (autocast) or ``"auto"``: bf16
+            where the device computes it natively (a CUDA GPU with bf16, a
+            CPU with AVX512-BF16 / AMX, where it trains ~2x faster), else fp32
+            (emulated bf16 is slower than fp32).
+        num_workers: data-loading processes (0: in the training process).
+        cache_images: keep decoded, resized images in memory.
+        checkpoint_every: save every this many steps (0: every epoch for an
+            epoch-based profile, else only at the end).
+        model_options: extra ``create_model`` options (stored in the
+            checkpoint's model config), e.g. CoS-PVNet's ``wsl_rates``; given
+            as a mapping or ``((name, value), ...)``, kept as the latter.
+        loss_scale: ``"channel-mean"`` (default): ``lambda_vec = 1 / (2K)`` and
+            ``lambda_e = 1 / K``, so the vector and confidence terms are means
+            over their channels as PVNet's reference implementation computes
+            its vector loss (the papers write the sums and give no
+            coefficients); ``"sum"``: every lambda 1.
+        e_rampup: fraction of the run over which the confidence / pixel-weight
+            term's weight ``lambda_e`` rises linearly from 0 (0: none). Its
+            label is built from the predicted vectors (``cos(v_hat, v)``, or
+            pvnet-vc's distance score), which are noise until the vectors are
+            learned: fitting that noise from the first step competes with the
+            segmentation in a short run (``tiny``, 200 steps: cos-pvnet's mean
+            mask IoU on ``lm`` 0.00 with the full weight from the start, 0.40
+            without the term).
+        source: where the settings come from.
+    """
+
+    name: str
+    description: str
+    input_scale: float
+    crop: tuple[int, int]
+    width: float
+    batch_size: int
+    epochs: int | None
+    steps: int | None
+    lr: float
+    weight_decay: float = 0.0
+    lr_schedule: str = "step"
+    lr_step_epochs: float = 20.0
+    lr_gamma: float = 0.5
+    lr_final_factor: float = 0.02
+    warmup_steps: int = 0
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    amp: str = "none"
+    num_workers: int = 0
+    cache_images: bool = True
+    checkpoint_every: int = 0
+    model_options: tuple[tuple[str, Any], ...] = ()
+    loss_scale: str = "channel-mean"
+    e_rampup: float = 0.0
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.model_options, Mapping):
+            object.__setattr__(self, "model_options", tuple((str(k), v) for k, v in self.model_options.items()))
+        self._check_length_and_batch()
+        self._check_choices()
+
+    def _fail(self, what: str) -> PvbenchError:
+        return PvbenchError(f"profile '{self.name}': {what}")
+
+    def _check_length_and_batch(self) -> None:
+        if (self.epochs is None) == (self.steps is None):
+            raise self._fail("set exactly one of epochs and steps")
+        for name in ("epochs", "steps"):
+            v = getattr(self, name)
+            if v is not None and (not isinstance(v, int) or v < 1):
+                raise self._fail(f"{name} must be a positive integer, got {v!r}")
+        if not isinstance(self.batch_size, int) or self.batch_size < 1:
+            raise self._fail(f"batch size must be a positive integer, got {self.batch_size!r}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise self._fail(f"learning rate must be positive, got {self.lr!r}")
+        if not self.width > 0:
+            raise self._fail(f"width must be positive, got {self.width!r}")
+        if len(self.crop) != 2 or any(int(c) < 8 or int(c) % 8 for c in self.crop):
+            raise self._fail(f"crop must be HxW, each a multiple of 8 (at least 8), got {self.crop!r}")
+
+    def _check_choices(self) -> None:
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise self._fail(f"lr schedule must be one of {', '.join(LR_SCHEDULES)}")
+        if self.loss_scale not in LOSS_SCALES:
+            raise self._fail(f"loss_scale must be one of {', '.join(LOSS_SCALES)}")
+        if self.amp not in AMP_MODES:
+            raise self._fail(f"amp must be one of {', '.join(AMP_MODES)}, got {self.amp!r}")
+        if not 0.0 <= self.e_rampup <= 1.0:
+            raise self._fail(f"e_rampup must be a fraction in [0, 1], got {self.e_rampup!r}")
+        if self.num_workers < 0 or self.warmup_steps < 0 or self.checkpoint_every < 0:
+            raise self._fail("workers, warm-up and checkpoint interval must be >= 0")
+        InputSpec(self.input_scale)  # validates the scale
+
+    def for_variant(self, variant: str) -> Profile:
+        """This profile with the settings the variant's registry entry sets for it."""
+        from .registry import get_variant  # lazy: the variants import the networks
+
+        options = get_variant(variant).profile_options(self.name)
+        return dataclasses.replace(self, **options) if options else self
+
+    def with_overrides(self, **overrides: Any) -> Profile:
+        """A copy with the non-None ``overrides``; ``epochs`` clears ``steps`` and vice versa."""
+        values = {k: v for k, v in overrides.items() if v is not None}
+        known = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise PvbenchError(f"unknown profile settings {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        if "epochs" in values and "steps" in values:
+            raise PvbenchError("give --epochs or --steps, not both")
+        if "epochs" in values:
+            values["steps"] = None
+        elif "steps" in values:
+            values["epochs"] = None
+        if "crop" in values:
+            values["crop"] = tuple(int(c) for c in values["crop"])
+        return dataclasses.replace(self, **values)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The settings that define training (no name / description / workers / checkpoint interval)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            if f.name in _NOT_TRAINING:
+                continue
+            v = getattr(self, f.name)
+            out[f.name] = v.to_dict() if isinstance(v, AugmentConfig) else (list(v) if isinstance(v, tuple) else v)
+        return out
+
+
+#: Every training profile, by name, in registration order.
+PROFILES: Registry[Profile] = Registry("training profile")
+
+
+def register_profile(profile: Profile) -> Profile:
+    """Add a profile to :data:`PROFILES` (error if the name is taken)."""
+    return PROFILES.register(profile.name, profile)
+
+
+def list_profiles() -> list[str]:
+    """Profile names, in registration order."""
+    return PROFILES.names()
+
+
+def get_profile(name: str) -> Profile:
+    """The registered profile ``name`` (error listing the known ones)."""
+    if name not in PROFILES:
+        raise PvbenchError(f"unknown training profile '{name}'; known profiles: {', '.join(PROFILES)}")
+    return PROFILES.get(name)
+
+
+register_profile(Profile(
+    name="tiny",
+    description="CI smoke run: lowers the loss well below its start in under a minute per variant on 2 CPU cores",
+    input_scale=0.25, crop=(64, 64), width=0.25, batch_size=8, epochs=None, steps=200,
+    lr=5e-3, lr_schedule="cosine", warmup_steps=10, amp="auto", e_rampup=1.0,
+    source="ours (papers' augmentation)",
+))
+register_profile(Profile(
+    name="cpu",
+    description="a real CPU run: 18-27 minutes per variant on 2 cores",
+    input_scale=0.5, crop=(96, 96), width=0.5, batch_size=16, epochs=None, steps=7500,
+    lr=2e-3, lr_schedule="cosine", warmup_steps=50, checkpoint_every=500, amp="auto",
+    source="ours (papers' augmentation and optimiser)",
+))
+register_profile(Profile(
+    name="paper",
+    description="the papers' settings for a GPU: full width, 480x640, batch 32 (CoS-PVNet 20), 200 (100) epochs",
+    input_scale=1.0, crop=(480, 640), width=1.0, batch_size=32, epochs=200, steps=None,
+    lr=1e-3, lr_schedule="step", lr_step_epochs=20.0, lr_gamma=0.5,
+    num_workers=6, cache_images=False,
+    source="spherical-robot paper V.A (batch 32, 200 epochs, halve lr every 20 epochs); "
+           "CoS-PVNet 4.1.2 (Adam lr 1e-3, batch 20, 100 epochs, augmentation)",
+))
