@@ -27,6 +27,7 @@ from pvbench.pvnet.checkpoint import (
     save_checkpoint,
 )
 from pvbench.pvnet.data import prepare_input
+from pvbench.pvnet.loop import TrainingLoop
 from pvbench.pvnet.profiles import PROFILES, Profile
 from pvbench.pvnet.registry import create_model, get_variant, list_variants
 from pvbench.pvnet.resnet import ResNet18Encoder
@@ -119,17 +120,17 @@ def test_resume_continues_from_the_saved_step(data: Path, tmp_path: Path, monkey
     kw = {"deterministic": True, "checkpoint_every": 2, "overrides": {"steps": 4}}
     whole = train(_opts(data, tmp_path / "whole", **kw))
 
-    original = train_mod._Loop._step
+    original = TrainingLoop._step
 
     def interrupt_at_3(self, batch, step):
         if step == 2:  # 0-based: the third update
             raise KeyboardInterrupt
         return original(self, batch, step)
 
-    monkeypatch.setattr(train_mod._Loop, "_step", interrupt_at_3)
+    monkeypatch.setattr(TrainingLoop, "_step", interrupt_at_3)
     with pytest.raises(KeyboardInterrupt):
         train(_opts(data, tmp_path / "part", **kw))
-    monkeypatch.setattr(train_mod._Loop, "_step", original)
+    monkeypatch.setattr(TrainingLoop, "_step", original)
     assert load_checkpoint(tmp_path / "part").meta.step == 2
     resumed = train(_opts(data, tmp_path / "part", resume=True, **kw))
     assert resumed.start_step == 2 and resumed.steps == 4
