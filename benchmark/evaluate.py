@@ -8,12 +8,15 @@ with perfect outputs. Model points for ADD / ADD-S are up to
 
 Times per image: ``net_ms`` (the network), ``vote_ms``, ``pnp_ms`` and
 ``other_ms`` (image loading, pre-processing and the metrics), so that the
-share of everything outside the network can be reported.
+share of everything outside the network can be reported; ``time_s`` is the
+method's wall time on the image (one prediction of the network, or the
+oracle's runs on every target of the object), the same on each of its rows.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -22,11 +25,12 @@ import torch
 
 from pvbench import __version__
 from pvbench.benchmark import metrics
-from pvbench.benchmark.results import RESULTS_FORMAT
+from pvbench.benchmark.results import RESULTS_FORMAT, format_vector
 from pvbench.dataset.atomic import atomic_write_bytes
 from pvbench.dataset.reader import BopDataset
 from pvbench.draw import BLUE, GREEN, draw_box
 from pvbench.progress import Progress
+from pvbench.workspace import overlays_dir
 
 MAX_MODEL_POINTS = 2000
 
@@ -62,6 +66,49 @@ def _overlay(rgb, K, T_gt, T_pred, corners) -> bytes:
     return buf.tobytes()
 
 
+@dataclass
+class _Estimate:
+    """One method's estimate of one target.
+
+    ``R``: (3, 3), ``t``: (3,) metres (meaningful when ``ok``); ``keypoints``:
+    (K, 2) px; ``mask``: (H, W) bool at the image's size; ``timing``: ms by
+    stage (``network``, ``voting``, ``pnp``, ``prepare``).
+    """
+
+    R: np.ndarray | None
+    t: np.ndarray | None
+    ok: bool
+    reason: str
+    keypoints: np.ndarray
+    mask: np.ndarray
+    timing: dict[str, float]
+
+
+def _oracle_estimate(sample, gt_id: int, kp3d: np.ndarray, T_gt: np.ndarray, K: np.ndarray, seed: int) -> _Estimate:
+    from pvbench.pvnet.oracle import run_oracle
+
+    gen = torch.Generator().manual_seed(seed)
+    ta = time.perf_counter()
+    res = run_oracle(sample.masks_visib[gt_id], kp3d, T_gt, K, generator=gen)
+    timing = {"network": 0.0, "voting": 1000 * (time.perf_counter() - ta), "pnp": 0.0, "prepare": 0.0}
+    pose = res.pose
+    kps = res.votes.mean.detach().cpu().double().numpy()
+    return _Estimate(pose.R, pose.t, pose.ok, pose.reason, kps, sample.masks_visib[gt_id], timing)
+
+
+def _network_estimate(p, width: int, height: int) -> _Estimate:
+    mask = cv2.resize(p.mask.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST) > 0
+    return _Estimate(p.R, p.t, p.ok, p.reason, p.keypoints, mask, p.timings_ms)
+
+
+def _pose_matrix(est: _Estimate) -> np.ndarray | None:
+    if not est.ok:
+        return None
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = est.R, est.t
+    return T
+
+
 def evaluate(
     ds: BopDataset,
     obj_id: int,
@@ -69,21 +116,24 @@ def evaluate(
     predictors: list[tuple[str, str, object]],
     oracle: bool = True,
     count: int | None = None,
-    overlay_dir: Path | None = None,
+    results_dir: Path | None = None,
     overlays: int = 0,
     seed: int = 0,
     progress: bool = True,
+    reference: str | None = None,
 ) -> list[dict]:
-    """Rows for every target of ``obj_id`` in ``ds`` (the first ``count`` images holding one).
+    """Rows (columns :data:`~pvbench.benchmark.results.COLUMNS`) for every target of
+    ``obj_id`` in ``ds`` (the first ``count`` images holding one).
 
     Args:
         predictors: ``(variant, model name, Predictor)``.
         oracle: also score the ground-truth-field oracle.
-        overlay_dir, overlays: save that many overlays per method (ground truth
-            green, prediction blue) under ``overlay_dir/<protocol>/<method>/``.
+        results_dir, overlays: save that many overlays per model (ground truth
+            green, prediction blue) in :func:`pvbench.workspace.overlays_dir`
+            of ``results_dir`` (none when ``results_dir`` is None).
+        reference: the protocol's reference dataset (``LINEMOD``, ``LM-O``)
+            written in every row, or None.
     """
-    from pvbench.pvnet.oracle import run_oracle
-
     info = ds.models.info(obj_id)
     mesh = ds.models.mesh(obj_id)
     pts = model_points(mesh.vertices)
@@ -93,7 +143,7 @@ def evaluate(
         labels = labels[:count]
     methods = [(v, m, p) for v, m, p in predictors] + ([("oracle", "oracle", None)] if oracle else [])
     rows: list[dict] = []
-    saved: dict[str, int] = {}
+    saved: dict[tuple[str, str], int] = {}
     bar = Progress(len(labels) * len(methods), f"evaluate {protocol}/{info.name}", unit="pred") if progress else None
     for lab in labels:
         t_load = time.perf_counter()
@@ -101,55 +151,50 @@ def evaluate(
         load_ms = 1000 * (time.perf_counter() - t_load)
         K = lab.camera.K
         for variant, model_name, predictor in methods:
-            preds = {}
-            timing = {"network": 0.0, "voting": 0.0, "pnp": 0.0, "prepare": 0.0}
+            preds, wall_s = {}, 0.0
             if predictor is not None:
-                for p in predictor.predict(sample.rgb, lab.camera):
-                    preds[p.obj_id] = p
+                t_predict = time.perf_counter()
+                preds = {p.obj_id: p for p in predictor.predict(sample.rgb, lab.camera)}
+                wall_s = time.perf_counter() - t_predict
+            image_rows = []
             for gt_id, t in enumerate(lab.targets):
                 if t.obj_id != obj_id:
                     continue
-                t_metric = time.perf_counter()
+                t_metric = time.perf_counter()  # the metrics, and the network's mask resized to the image
                 if predictor is None:
-                    gen = torch.Generator().manual_seed(seed)
-                    ta = time.perf_counter()
-                    res = run_oracle(sample.masks_visib[gt_id], kp3d, t.T_m2c, K, generator=gen)
-                    pose, votes = res.pose, res.votes
-                    timing = {"network": 0.0, "voting": 1000 * (time.perf_counter() - ta), "pnp": 0.0, "prepare": 0.0}
-                    R_e, t_e, ok, reason = pose.R, pose.t, pose.ok, pose.reason
-                    kps = votes.mean.detach().cpu().double().numpy()
-                    pred_mask = sample.masks_visib[gt_id]
+                    est = _oracle_estimate(sample, gt_id, kp3d, t.T_m2c, K, seed)
+                    wall_s += time.perf_counter() - t_metric
                     t_metric = time.perf_counter()
                 else:
-                    p = preds[obj_id]
-                    timing = p.timings_ms
-                    R_e, t_e, ok, reason, kps = p.R, p.t, p.ok, p.reason, p.keypoints
-                    pred_mask = cv2.resize(p.mask.astype(np.uint8), (lab.camera.width, lab.camera.height), interpolation=cv2.INTER_NEAREST) > 0
-                s = score(R_e if ok else None, t_e, t.T_m2c, K, pts, info.diameter, info.symmetric)
+                    est = _network_estimate(preds[obj_id], lab.camera.width, lab.camera.height)
+                s = score(est.R if est.ok else None, est.t, t.T_m2c, K, pts, info.diameter, info.symmetric)
                 kp_gt = ds.keypoints_2d(lab, gt_id, len(kp3d) - 1)
-                err = np.linalg.norm(kps - kp_gt, axis=1)
+                err = np.linalg.norm(est.keypoints - kp_gt, axis=1)
                 kp_err = float(np.nanmean(err)) if np.isfinite(err).any() else np.nan
-                iou = metrics.mask_iou(pred_mask, sample.masks_visib[gt_id])
+                iou = metrics.mask_iou(est.mask, sample.masks_visib[gt_id])
                 metric_ms = 1000 * (time.perf_counter() - t_metric)
-                rows.append({
+                timing = est.timing
+                image_rows.append({
                     "results_format": RESULTS_FORMAT, "pvbench_version": __version__, "variant": variant, "model": model_name,
                     "object": info.name, "obj_id": obj_id, "protocol": protocol, "scene_id": lab.scene_id, "im_id": lab.im_id,
                     "gt_id": gt_id, "symmetric": info.symmetric, "diameter_m": info.diameter,
                     "occlusion": (t.occlusion_measured if t.occlusion_measured is not None else 1.0 - t.visib_fract),
-                    "reason": "" if ok else reason, **s, "kp_err_px": kp_err, "mask_iou": iou,
+                    "reason": "" if est.ok else est.reason, **s, "kp_err_px": kp_err, "mask_iou": iou,
                     "net_ms": timing.get("network", 0.0), "vote_ms": timing.get("voting", 0.0), "pnp_ms": timing.get("pnp", 0.0),
                     "other_ms": timing.get("prepare", 0.0) + metric_ms + load_ms / len(methods),
                     "device": str(getattr(predictor, "device", "cpu")),
+                    "reference": reference or "",
+                    "R_est": format_vector(est.R if est.ok else None), "t_est_m": format_vector(est.t if est.ok else None),
                 })
-                if overlay_dir is not None and saved.get(model_name, 0) < overlays:
-                    T_pred = None
-                    if ok:
-                        T_pred = np.eye(4)
-                        T_pred[:3, :3], T_pred[:3, 3] = R_e, t_e
+                key = (variant, model_name)
+                if results_dir is not None and saved.get(key, 0) < overlays:
                     name = f"{info.name}_{lab.scene_id:06d}_{lab.im_id:06d}_{gt_id}.png"
-                    atomic_write_bytes(Path(overlay_dir) / protocol / variant / name,
-                                       _overlay(sample.rgb, K, t.T_m2c, T_pred, mesh.corners))
-                    saved[model_name] = saved.get(model_name, 0) + 1
+                    folder = overlays_dir(results_dir, protocol, variant, model_name)
+                    atomic_write_bytes(folder / name, _overlay(sample.rgb, K, t.T_m2c, _pose_matrix(est), mesh.corners))
+                    saved[key] = saved.get(key, 0) + 1
+            for row in image_rows:  # one time per image: the oracle's runs on every target of it add up
+                row["time_s"] = wall_s
+            rows.extend(image_rows)
             if bar:
                 bar.update(1)
     if bar:

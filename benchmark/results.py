@@ -1,22 +1,31 @@
 """The per-target results file written by ``pvbench evaluate`` (CSV).
 
 One row per (variant, object, protocol, image, target). Lengths in metres,
-angles in degrees, times in milliseconds. A target without a pose has
-``pose_found = False``, empty errors and every ``*_pass`` False (a miss).
-Every row carries ``results_format`` so a file from another pvbench layout is
-recognised and refused with a clear error.
+angles in degrees, times in milliseconds unless a column says otherwise. A
+target without a pose has ``pose_found = False``, empty errors and every
+``*_pass`` False (a miss). Every row carries ``results_format`` so a file from
+another pvbench layout is recognised and refused with a clear error.
+
+Format 2 added :data:`FORMAT_2_COLUMNS` (the protocol's reference dataset, the
+estimated pose and the method's time per image). A format-1 file is still
+read: its rows get the reference dataset of their protocol as registered
+(none for a protocol that is not registered), no pose and no time.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from pvbench.dataset.atomic import atomic_write_text
 from pvbench.errors import PvbenchError
 
-RESULTS_FORMAT = 1
+RESULTS_FORMAT = 2
+#: The formats :func:`read_results` reads.
+READABLE_FORMATS = (1, 2)
 
 #: Columns and their meaning.
 COLUMNS: dict[str, str] = {
@@ -51,14 +60,44 @@ COLUMNS: dict[str, str] = {
     "pnp_ms": "PnP time",
     "other_ms": "everything else: preprocessing, I/O, metrics",
     "device": "where the network ran",
+    "reference": "the real dataset whose reported numbers the protocol is tabled beside: LINEMOD, LM-O or empty",
+    "R_est": "estimated rotation, model to camera: 9 numbers, row-major, space-separated (empty without a pose)",
+    "t_est_m": "estimated translation, model to camera: 3 numbers in metres, space-separated (empty without a pose)",
+    "time_s": "wall time of the method on the image (network or oracle, voting, PnP), s; empty when unknown",
 }
+
+#: The columns format 1 lacks.
+FORMAT_2_COLUMNS: tuple[str, ...] = ("reference", "R_est", "t_est_m", "time_s")
+_TEXT_COLUMNS = ("reason", "reference", "R_est", "t_est_m")
+
+
+def format_vector(values: np.ndarray | None) -> str:
+    """``(N,)`` or ``(3, 3)`` numbers -> ``"a b c ..."`` (row-major, 12 significant digits); None -> ``""``."""
+    if values is None:
+        return ""
+    return " ".join(f"{float(v):.12g}" for v in np.asarray(values, dtype=np.float64).ravel())
+
+
+def parse_vector(text: str, size: int, where: str) -> np.ndarray:
+    """``"a b c ..."`` -> ``(size,)`` float64.
+
+    Raises:
+        PvbenchError: naming ``where`` when the text is not ``size`` numbers.
+    """
+    try:
+        values = np.array([float(v) for v in str(text).split()], dtype=np.float64)
+    except ValueError:
+        values = np.zeros(0)
+    if values.shape != (size,) or not np.isfinite(values).all():
+        raise PvbenchError(f"{where}: '{text}' is not {size} space-separated finite numbers")
+    return values
 
 
 def write_results(path: str | Path, df: pd.DataFrame) -> None:
     """Write ``df`` (columns :data:`COLUMNS`) as CSV, atomically, sorted for stable output."""
     missing = [c for c in COLUMNS if c not in df.columns]
     if missing:
-        raise ValueError(f"results lack columns {missing}")
+        raise PvbenchError(f"{path}: cannot write results without the columns {', '.join(missing)}")
     df = df[list(COLUMNS)].sort_values(["protocol", "variant", "model", "object", "scene_id", "im_id", "gt_id"], kind="stable")
     atomic_write_text(path, df.to_csv(index=False, float_format="%.9g"))
 
@@ -72,17 +111,60 @@ def read_results(path: str | Path) -> pd.DataFrame:
         df = pd.read_csv(path, keep_default_na=True)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise PvbenchError(f"{path}: not a readable results CSV ({exc})") from None
-    missing = [c for c in COLUMNS if c not in df.columns]
+    missing = [c for c in COLUMNS if c not in df.columns and c not in FORMAT_2_COLUMNS]
     if missing:
         raise PvbenchError(f"{path}: missing columns {', '.join(missing)}; expected the columns pvbench evaluate writes")
-    formats = sorted(set(df["results_format"].dropna().astype(int)))
-    if formats != [RESULTS_FORMAT]:
+    try:
+        formats = sorted(set(df["results_format"].dropna().astype(int)))
+    except (TypeError, ValueError):
+        formats = sorted(set(df["results_format"].astype(str)))
+    if not formats or not set(formats) <= set(READABLE_FORMATS):
         versions = ", ".join(sorted(set(df["pvbench_version"].astype(str))))
         raise PvbenchError(
-            f"{path}: results format {formats} (pvbench {versions}) is not the one this pvbench "
-            f"reads ({RESULTS_FORMAT}); re-run `pvbench evaluate`"
+            f"{path}: results format {formats} (pvbench {versions}) is not one this pvbench "
+            f"reads ({', '.join(map(str, READABLE_FORMATS))}); re-run `pvbench evaluate`"
         )
-    df["reason"] = df["reason"].astype(object).where(df["reason"].notna(), "").astype(str)
+    newer = [c for c in FORMAT_2_COLUMNS if c not in df.columns]
+    if newer and max(formats) >= 2:
+        raise PvbenchError(f"{path}: results format 2 without the columns {', '.join(newer)}")
+    for c in newer:
+        df[c] = np.nan
+    old = pd.to_numeric(df["results_format"], errors="coerce") == 1
+    for c in _TEXT_COLUMNS:
+        df[c] = df[c].astype(object).where(df[c].notna(), "").astype(str)
+    df["time_s"] = pd.to_numeric(df["time_s"], errors="coerce")
+    unset = old & (df["reference"] == "")
+    if unset.any():
+        df.loc[unset, "reference"] = df.loc[unset, "protocol"].map(_registered_reference)
     for c in ("pose_found", "add_pass", "proj_pass", "cm5deg_pass", "symmetric"):
         df[c] = df[c].astype(str).str.lower().isin(["true", "1"])
     return df
+
+
+def _registered_reference(protocol: str) -> str:
+    from pvbench.benchmark.protocols import registered_reference
+
+    return registered_reference(str(protocol)) or ""
+
+
+def protocol_references(df: pd.DataFrame, where: str | Path = "results") -> dict[str, str | None]:
+    """``{protocol: reference dataset or None}`` from the rows' ``reference`` column.
+
+    Ordered as the tables list protocols: the registered ones in registration
+    order, then the others by name.
+
+    Raises:
+        PvbenchError: naming ``where`` and the protocol when its rows disagree.
+    """
+    from pvbench.benchmark.protocols import PROTOCOLS
+
+    refs: dict[str, str | None] = {}
+    for protocol, group in df.groupby("protocol", sort=True):
+        values = sorted(set(group["reference"].astype(str)))
+        if len(values) > 1:
+            shown = ", ".join(v or "(none)" for v in values)
+            raise PvbenchError(f"{where}: protocol '{protocol}' has rows with different reference datasets ({shown}); "
+                               "evaluate it again with one --bop-reference")
+        refs[str(protocol)] = values[0] or None
+    order: Sequence[str] = [p for p in PROTOCOLS.names() if p in refs] + sorted(p for p in refs if p not in PROTOCOLS)
+    return {p: refs[p] for p in order}

@@ -11,8 +11,7 @@ average before and after is reported with them):
   width, batch 32 / 20) runs with a batch of ``--paper-batch`` (2) and says so:
   a full batch takes minutes per step there.
   Two reference rows follow: ``pvnet`` at 128x128, full and half width,
-  batch 8 (the configurations the issue quotes: about 14 and 44 images/s on
-  2 cores).
+  batch 8 (about 14 and 44 images/s on 2 cores).
 * **data**: samples/s of the data pipeline (decode once, then resize /
   augment / normalise, in one process) for each profile, on a small
   synthetic dataset, to show whether loading can keep up with the step.
@@ -27,30 +26,44 @@ writes every number with the machine description.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
 import statistics
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 RESOLUTIONS = ((128, 128), (240, 320), (480, 640))
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--quick", action="store_true", help="smoke version: tiny profile, 128x128, one repetition")
-    parser.add_argument("--json", type=Path, help="also write the results to this JSON file")
-    parser.add_argument("--variants", help="comma-separated variants (default: all registered)")
-    parser.add_argument("--profiles", help="comma-separated training profiles (default: all)")
-    parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda[:N]")
-    parser.add_argument("--reps", type=int, default=3, help="timed repetitions per forward measurement (3)")
-    parser.add_argument("--steps", type=int, default=3, help="timed training steps per profile and variant (3)")
-    parser.add_argument("--paper-batch", type=int, default=2,
-                        help="batch of the paper profile on a CPU (2; its own 32 / 20 on a GPU)")
-    parser.add_argument("--no-data", action="store_true", help="skip the data-pipeline measurement")
+@dataclass(frozen=True)
+class TrainBenchOptions:
+    """What ``pvbench bench train`` measures (its options, parsed).
+
+    Attributes:
+        quick: the smoke version (tiny profile, 128x128, one repetition).
+        json: also write the results to this JSON file (None: do not).
+        variants: network variants (None: every registered one).
+        profiles: training profiles (None: all).
+        device: ``auto`` (CUDA when present), ``cpu``, ``cuda[:N]``.
+        reps: timed repetitions per forward measurement.
+        steps: timed training steps per profile and variant.
+        paper_batch: batch of the ``paper`` profile on a CPU.
+        data: also measure the data pipeline.
+    """
+
+    quick: bool = False
+    json: Path | None = None
+    variants: tuple[str, ...] | None = None
+    profiles: tuple[str, ...] | None = None
+    device: str = "auto"
+    reps: int = 3
+    steps: int = 3
+    paper_batch: int = 2
+    data: bool = True
 
 
 def _sync(device) -> None:
@@ -172,24 +185,25 @@ def _load() -> list[float] | None:
         return None
 
 
-def run(args: argparse.Namespace) -> int:
+def run(opts: TrainBenchOptions) -> dict[str, Any]:
+    """Measure, printing a Markdown table per measurement; every number as a dict (what ``json`` gets)."""
     import torch
 
     from pvbench.errors import PvbenchError
     from pvbench.pvnet.registry import list_variants
     from pvbench.pvnet.train import PROFILES, get_profile, resolve_device
 
-    device = resolve_device(args.device)
-    variants = [v.strip() for v in args.variants.split(",")] if args.variants else list_variants()
+    device = resolve_device(opts.device)
+    variants = list(opts.variants) if opts.variants else list_variants()
     known = list_variants()
     for v in variants:
         if v not in known:
             raise PvbenchError(f"unknown network variant '{v}'; known variants: {', '.join(known)}")
-    profile_names = [p.strip() for p in args.profiles.split(",")] if args.profiles else list(PROFILES)
+    profile_names = list(opts.profiles) if opts.profiles else list(PROFILES)
     profiles = [get_profile(p) for p in profile_names]
     resolutions = RESOLUTIONS
-    reps, steps = args.reps, args.steps
-    if args.quick:
+    reps, steps = opts.reps, opts.steps
+    if opts.quick:
         profiles = [get_profile("tiny")]
         resolutions, reps, steps = RESOLUTIONS[:1], 1, 1
     if reps < 1 or steps < 1:
@@ -210,14 +224,14 @@ def run(args: argparse.Namespace) -> int:
     for profile in profiles:
         for variant in variants:
             p = profile.for_variant(variant)
-            batch = p.batch_size if device.type == "cuda" or p.name != "paper" else min(p.batch_size, args.paper_batch)
+            batch = p.batch_size if device.type == "cuda" or p.name != "paper" else min(p.batch_size, opts.paper_batch)
             r = measure_train(variant, p, device, steps, batch)
             results["train"].append(r)
             note = "" if batch == p.batch_size else f" (of {p.batch_size})"
             print(f"| {p.name} | {variant} | {p.crop[0]}x{p.crop[1]} | {p.width:g} | {batch}{note} | {r['precision']} | "
                   f"{r['images_per_s']:.1f} | {r['images_per_s_best']:.1f} |", flush=True)
 
-    if not args.quick:  # the issue's reference points: PVNet at 128x128, full and half width, batch 8
+    if not opts.quick:  # reference points: PVNet at 128x128, full and half width, batch 8
         import dataclasses
 
         for width in (1.0, 0.5):
@@ -228,7 +242,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"| (reference) | pvnet | 128x128 | {width:g} | 8 | fp32 | {r['images_per_s']:.1f} | "
                   f"{r['images_per_s_best']:.1f} |", flush=True)
 
-    if not args.no_data:
+    if opts.data:
         from pvbench.dataset.models import open_models
         from pvbench.dataset.synthetic import make_dataset
 
@@ -236,9 +250,9 @@ def run(args: argparse.Namespace) -> int:
         print("| profile | scale | crop | cached | samples/s |")
         print("|---|---|---|---|---|")
         with tempfile.TemporaryDirectory() as tmp:
-            make_dataset(Path(tmp), open_models(), [9], n_images=4 if args.quick else 8, seed=0)
+            make_dataset(Path(tmp), open_models(), [9], n_images=4 if opts.quick else 8, seed=0)
             for profile in profiles:
-                rate = measure_data(profile, Path(tmp), passes=1 if args.quick else 2)
+                rate = measure_data(profile, Path(tmp), passes=1 if opts.quick else 2)
                 results["data"].append({"profile": profile.name, "samples_per_s": rate})
                 print(f"| {profile.name} | {profile.input_scale:g} | {profile.crop[0]}x{profile.crop[1]} | "
                       f"{'yes' if profile.cache_images else 'no'} | {rate:.0f} |", flush=True)
@@ -260,8 +274,8 @@ def run(args: argparse.Namespace) -> int:
 
     info["load_after"] = _load()
     print(f"\nload average after: {info['load_after']} (numbers taken under load are lower bounds of the speed)")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
-        print(f"wrote {args.json}")
-    return 0
+    if opts.json:
+        opts.json.parent.mkdir(parents=True, exist_ok=True)
+        opts.json.write_text(json.dumps(results, indent=2) + "\n")
+        print(f"wrote {opts.json}")
+    return results

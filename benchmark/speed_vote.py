@@ -29,12 +29,12 @@ time) is the work done, inflated by spinning threads when more than one runs.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -42,34 +42,42 @@ DEFAULT_SIZES = (500, 2000, 10000, 30000)
 _AXES_M = (0.05, 0.035, 0.025)
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Declare the benchmark's options (no heavy imports here)."""
-    parser.add_argument(
-        "--sizes", default=",".join(map(str, DEFAULT_SIZES)),
-        help="comma-separated mask sizes in pixels (default %(default)s)",
-    )
-    parser.add_argument("--repeats", type=int, default=30, help="timed runs per size (default %(default)s)")
-    parser.add_argument("--warmup", type=int, default=3, help="untimed runs per size first (default %(default)s)")
-    parser.add_argument("--noise-deg", type=float, default=3.0, help="angular noise std of the field, degrees (default %(default)s)")
-    parser.add_argument("--outliers", type=float, default=0.2, help="fraction of pixels with random vectors (default %(default)s)")
-    parser.add_argument("--variant", default="pvnet", help="pixel filter: pvnet, pvnet-vc or cos-pvnet (default %(default)s)")
-    parser.add_argument("--ref-hypotheses", type=int, default=4096, help="hypotheses of the exhaustive reference (default %(default)s)")
-    parser.add_argument("--device", default="cpu", help="cpu or cuda (default %(default)s)")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's default)")
-    parser.add_argument("--seed", type=int, default=0, help="base seed (default %(default)s)")
-    parser.add_argument("--json", metavar="FILE", default=None, help="also write the table as JSON to FILE")
+@dataclass(frozen=True)
+class VoteBenchOptions:
+    """What ``pvbench bench vote`` measures (its options, parsed).
+
+    Attributes:
+        sizes: mask sizes, pixels (each in 50..200,000).
+        repeats: timed runs per size; warmup: untimed runs per size first.
+        noise_deg: angular noise std of the field, degrees.
+        outliers: fraction of pixels with random vectors.
+        variant: pixel filter (``pvnet``, ``pvnet-vc``, ``cos-pvnet``).
+        ref_hypotheses: hypotheses of the exhaustive reference.
+        device: ``cpu`` or ``cuda``.
+        threads: torch CPU threads (None: torch's default).
+        seed: base seed.
+        json: also write the table as JSON here (None: do not).
+    """
+
+    sizes: tuple[int, ...] = DEFAULT_SIZES
+    repeats: int = 30
+    warmup: int = 3
+    noise_deg: float = 3.0
+    outliers: float = 0.2
+    variant: str = "pvnet"
+    ref_hypotheses: int = 4096
+    device: str = "cpu"
+    threads: int | None = None
+    seed: int = 0
+    json: Path | None = None
 
 
-def _parse_sizes(text: str) -> list[int]:
+def _check_sizes(sizes: tuple[int, ...]) -> list[int]:
     from pvbench.errors import PvbenchError
 
-    try:
-        sizes = [int(s) for s in text.split(",") if s.strip()]
-    except ValueError:
-        raise PvbenchError(f"--sizes must be comma-separated integers, got '{text}'") from None
     if not sizes or any(s < 50 or s > 200_000 for s in sizes):
-        raise PvbenchError(f"--sizes must be in 50..200000 pixels, got '{text}'")
-    return sizes
+        raise PvbenchError(f"--sizes must be in 50..200000 pixels, got '{','.join(map(str, sizes))}'")
+    return list(sizes)
 
 
 def keypoints_3d():
@@ -141,7 +149,7 @@ def _median(values: list[float]) -> float:
     return float(np.median(values)) if values else math.nan
 
 
-def measure(args: argparse.Namespace) -> dict[str, Any]:
+def measure(opts: VoteBenchOptions) -> dict[str, Any]:
     """Run the benchmark; returns the table as a dict (what ``--json`` writes)."""
     import numpy as np
     import torch
@@ -152,20 +160,20 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     from pvbench.pvnet.pnp import PnPConfig, solve_pose
     from pvbench.pvnet.voting import VotingConfig, get_pixel_filter, vote_keypoints
 
-    sizes = _parse_sizes(args.sizes)
-    if args.repeats < 1 or args.warmup < 0:
+    sizes = _check_sizes(opts.sizes)
+    if opts.repeats < 1 or opts.warmup < 0:
         raise PvbenchError("--repeats must be >= 1 and --warmup >= 0")
-    if args.threads is not None:
-        if args.threads < 1:
+    if opts.threads is not None:
+        if opts.threads < 1:
             raise PvbenchError("--threads must be >= 1")
-        torch.set_num_threads(args.threads)
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        torch.set_num_threads(opts.threads)
+    if opts.device.startswith("cuda") and not torch.cuda.is_available():
         raise PvbenchError("--device cuda: no CUDA device is available")
-    device = torch.device(args.device)
-    flt = get_pixel_filter(args.variant)
+    device = torch.device(opts.device)
+    flt = get_pixel_filter(opts.variant)
     cfg = VotingConfig()
     ref_cfg = VotingConfig(
-        n_hypotheses=args.ref_hypotheses, max_pixels=None, max_refine_pixels=None, max_rounds=1,
+        n_hypotheses=opts.ref_hypotheses, max_pixels=None, max_refine_pixels=None, max_rounds=1,
         refine_iterations=cfg.refine_iterations,
     )
     pnp_cfg = PnPConfig()
@@ -177,13 +185,13 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         T, mask_np, X, K = make_scene(n)
         kp = project_points(K, T, X)
         field = gt_vector_field(
-            torch.from_numpy(mask_np), kp, angular_noise_deg=args.noise_deg, outlier_fraction=args.outliers,
-            generator=torch.Generator().manual_seed(args.seed * 1000 + si), device=device,
+            torch.from_numpy(mask_np), kp, angular_noise_deg=opts.noise_deg, outlier_fraction=opts.outliers,
+            generator=torch.Generator().manual_seed(opts.seed * 1000 + si), device=device,
         )
         out = oracle_outputs(field, flt.name)
         conf = out["conf"][0] if "conf" in out else None
         ref = vote_keypoints(
-            field.mask, field.vertex, conf, ref_cfg, torch.Generator().manual_seed(args.seed * 1000 + 999), variant=flt
+            field.mask, field.vertex, conf, ref_cfg, torch.Generator().manual_seed(opts.seed * 1000 + 999), variant=flt
         )
         ref_mean = ref.mean.cpu()
         t_vote, t_plain, t_unc, t_total, c_total, err_ref, err_gt, ok = [], [], [], [], [], [], [], []
@@ -191,8 +199,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
             0 <= round(u) < mask_np.shape[1] and 0 <= round(v) < mask_np.shape[0] and mask_np[round(v), round(u)]
             for u, v in kp
         ))
-        for r in range(args.warmup + args.repeats):
-            g = torch.Generator().manual_seed(args.seed * 1000 + si * 100_003 + r + 1)
+        for r in range(opts.warmup + opts.repeats):
+            g = torch.Generator().manual_seed(opts.seed * 1000 + si * 100_003 + r + 1)
             sync()
             t0, c0 = time.perf_counter(), time.process_time()
             votes = vote_keypoints(field.mask, field.vertex, conf, cfg, g, variant=flt)
@@ -202,7 +210,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
             t2, c2 = time.perf_counter(), time.process_time()
             unc = solve_pose(X, votes, K, method="uncertainty", config=pnp_cfg)
             t3, c3 = time.perf_counter(), time.process_time()
-            if r < args.warmup:
+            if r < opts.warmup:
                 continue
             c_total.append((c1 - c0 + c3 - c2) * 1e3)
             t_vote.append((t1 - t0) * 1e3)
@@ -237,9 +245,9 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         "torch_version": torch.__version__,
         "variant": flt.name,
         "num_keypoints": 9,
-        "noise_deg": args.noise_deg,
-        "outlier_fraction": args.outliers,
-        "repeats": args.repeats,
+        "noise_deg": opts.noise_deg,
+        "outlier_fraction": opts.outliers,
+        "repeats": opts.repeats,
         "voting_config": {k: v for k, v in cfg.__dict__.items()},
         "reference_config": {k: v for k, v in ref_cfg.__dict__.items()},
         "load_average_1min": [load_start, _load_average()],
@@ -303,10 +311,11 @@ def write_json_atomic(path: str | os.PathLike, data: dict[str, Any]) -> None:
         raise
 
 
-def run(args: argparse.Namespace) -> int:
-    result = measure(args)
+def run(opts: VoteBenchOptions) -> dict[str, Any]:
+    """Measure, print the table, write the JSON when asked; the table as a dict."""
+    result = measure(opts)
     print(format_table(result))
-    if args.json:
-        write_json_atomic(args.json, result)
-        print(f"wrote {args.json}")
-    return 0
+    if opts.json:
+        write_json_atomic(opts.json, result)
+        print(f"wrote {opts.json}")
+    return result

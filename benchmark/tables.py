@@ -32,6 +32,7 @@ import pandas as pd
 from pvbench.benchmark.metrics import accuracy_curve
 from pvbench.dataset.atomic import atomic_write_bytes, atomic_write_text
 from pvbench.objects import LINEMOD_IDS
+from pvbench.workspace import overlays_dir
 
 METRICS: list[tuple[str, str, str]] = [
     ("proj_pass", "2D projection (< 5 px)", "proj2d"),
@@ -405,27 +406,39 @@ def plot_curves(curves: dict, protocol: str, path: Path) -> None:
     plt.close(fig)
 
 
-def overlay_grid(overlay_dir: Path, protocol: str, methods: list[str], path: Path, max_rows: int = 4) -> bool:
-    """Compose saved overlays ``overlays/<protocol>/<method>/<name>.png`` into one grid."""
+def _overlay_folders(results_dir: Path, sub: pd.DataFrame, protocol: str) -> dict[str, list[Path]]:
+    """``{method: its models' overlay folders}`` for one protocol's rows, in the tables' method order."""
+    folders = {}
+    for m in _methods(sub):
+        pairs = sub[sub["method"] == m][["variant", "model"]].drop_duplicates().sort_values(["variant", "model"])
+        folders[m] = [overlays_dir(results_dir, protocol, v, model) for v, model in pairs.itertuples(index=False)]
+    return folders
+
+
+def overlay_grid(folders: dict[str, list[Path]], path: Path, max_rows: int = 4) -> bool:
+    """Compose saved overlays into one grid: a column per method, a row per image name.
+
+    Args:
+        folders: ``{method: folders}``; a method's overlay of an image is the
+            first of its folders holding that file name (each model saves its
+            own objects', under :func:`pvbench.workspace.overlays_dir`).
+    """
     import cv2
 
-    base = overlay_dir / protocol
-    if not base.is_dir():
-        return False
-    names = sorted({p.name for m in methods for p in (base / m).glob("*.png")})[:max_rows]
+    names = sorted({p.name for fs in folders.values() for f in fs for p in f.glob("*.png")})[:max_rows]
     if not names:
         return False
     tiles = []
     for name in names:
         row = []
-        for m in methods:
-            img = cv2.imread(str(base / m / name))
-            row.append(img if img is not None else None)
+        for fs in folders.values():
+            found = next((f / name for f in fs if (f / name).is_file()), None)
+            row.append(cv2.imread(str(found)) if found is not None else None)
         shape = next((t.shape for t in row if t is not None), None)
         if shape is None:
             continue
         row = [t if t is not None else np.zeros(shape, np.uint8) for t in row]
-        for t, m in zip(row, methods):
+        for t, m in zip(row, folders):
             cv2.putText(t, m, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2, cv2.LINE_AA)
         tiles.append(np.concatenate(row, axis=1))
     if not tiles:
@@ -438,8 +451,15 @@ def overlay_grid(overlay_dir: Path, protocol: str, methods: list[str], path: Pat
 # --- the whole output ------------------------------------------------------------
 
 
-def build(results: pd.DataFrame, out: Path, protocol_refs: dict[str, str | None], overlay_dir: Path | None = None) -> list[Path]:
-    """Write every table and figure for ``results`` into ``out``; returns the files written."""
+def build(results: pd.DataFrame, out: Path, protocol_refs: dict[str, str | None], results_dir: Path | None = None) -> list[Path]:
+    """Write every table and figure for ``results`` into ``out``; returns the files written.
+
+    Args:
+        protocol_refs: ``{protocol: reference dataset or None}``, in the order
+            the protocols are listed (others follow by name).
+        results_dir: the folder whose ``overlays/`` hold ``pvbench evaluate``'s
+            overlays (None: no overlay grid).
+    """
     from pvbench import __version__
 
     out = Path(out)
@@ -479,9 +499,9 @@ def build(results: pd.DataFrame, out: Path, protocol_refs: dict[str, str | None]
         plot_curves(curves, protocol, p)
         written.append(p)
         index.append(f"![accuracy-threshold curves](figures/{p.name})\n")
-        if overlay_dir is not None:
+        if results_dir is not None:
             p = out / "figures" / f"{protocol}-overlays.png"
-            if overlay_grid(overlay_dir, protocol, _methods(df[df["protocol"] == protocol]), p):
+            if overlay_grid(_overlay_folders(results_dir, df[df["protocol"] == protocol], protocol), p):
                 written.append(p)
                 index.append(f"Qualitative results (ground truth green, prediction blue):\n\n![overlays](figures/{p.name})\n")
     index += ["## Speed", ""]
@@ -490,3 +510,49 @@ def build(results: pd.DataFrame, out: Path, protocol_refs: dict[str, str | None]
     atomic_write_text(p, "\n".join(index) + "\n")
     written.append(p)
     return written
+
+
+@dataclass
+class TablesSummary:
+    """What :func:`write_tables` wrote: ``files`` in ``out``, and the protocols tabled, in order."""
+
+    out: Path
+    files: list[Path]
+    protocols: list[str]
+
+    def main_tables(self) -> str:
+        """The accuracy tables (2D projection, ADD(-S)) of every protocol and the speed table, as Markdown."""
+        parts = []
+        for protocol in self.protocols:
+            for key in ("proj2d", "add"):
+                md = self.out / "tables" / f"{protocol}-{key}.md"
+                if md.is_file():
+                    parts.append(md.read_text())
+        parts.append((self.out / "tables" / "speed.md").read_text())
+        return "\n".join(parts)
+
+    def report(self) -> str:
+        figures = sum(1 for p in self.files if p.suffix == ".png")
+        return f"{len(self.files)} files ({figures} figures) in {self.out}; start at {self.out / 'index.md'}"
+
+
+def write_tables(results: Path | None = None, out: Path | None = None) -> TablesSummary:
+    """Every table and figure of a results file, into ``out`` (default: the results file's folder).
+
+    Each protocol's reference dataset comes from its rows
+    (:func:`pvbench.benchmark.results.protocol_references`); overlays from
+    ``overlays/`` next to the results file, when there.
+
+    Args:
+        results: the results CSV (None: :func:`pvbench.workspace.results_file`).
+    """
+    from pvbench.benchmark.results import protocol_references, read_results
+    from pvbench.workspace import results_file
+
+    results = results_file() if results is None else Path(results)
+    df = read_results(results)
+    out = results.parent if out is None else Path(out)
+    refs = protocol_references(df, results)
+    has_overlays = (results.parent / "overlays").is_dir()
+    files = build(df, out, refs, results.parent if has_overlays else None)
+    return TablesSummary(out, files, list(refs))

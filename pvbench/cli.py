@@ -10,13 +10,16 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from collections.abc import Sequence
 
 from pvbench import __version__
 from pvbench.commands import COMMANDS
 from pvbench.errors import PvbenchError
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
+    """The parser of ``pvbench``; only the command named in ``argv`` (the
+    arguments after the program name) declares its own arguments."""
     parser = argparse.ArgumentParser(
         prog="pvbench",
         description="Synthetic data and benchmarks for PVNet-style 6D pose estimation.",
@@ -25,7 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     # The command is the first token that is not an option; only its module is
     # imported to declare its arguments, so `pvbench --help` stays fast.
-    chosen = next((a for a in sys.argv[1:] if not a.startswith("-")), None)
+    chosen = next((a for a in argv if not a.startswith("-")), None)
     for name, (module, help_) in COMMANDS.items():
         p = sub.add_parser(name, help=help_, description=help_)
         if name == chosen:
@@ -34,11 +37,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    if argv is not None:
-        sys.argv = [sys.argv[0], *argv]
-    parser = build_parser()
-    args = parser.parse_args()
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``pvbench`` on ``argv`` (default: ``sys.argv[1:]``); the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv)
+    args = parser.parse_args(argv)
     module = importlib.import_module(args._module)
     try:
         return int(module.run(args) or 0)

@@ -6,7 +6,8 @@ The root is ``$PVBENCH_WORKSPACE`` (``~`` expanded; unset or empty means
     datasets/<name>/                          rendered training data
     models/<variant>-<obj1+obj2>-<profile>/   trained models (checkpoint.pt, model.json, train_log.jsonl)
     protocols/<protocol>/<object>/            the protocols' test sets
-    results/                                  results.csv, BOP19 CSVs, tables, figures
+    results/                                  results.csv, tables, figures
+    results/bop19/                            BOP19 CSVs (METHOD_DATASET-SPLIT.csv)
     results/overlays/<protocol>/<variant>/<model>/
 
 Every function takes an optional ``root`` so that a caller with a workspace of
@@ -21,6 +22,7 @@ from pathlib import Path
 
 __all__ = [
     "ENV",
+    "bop19_dir",
     "dataset_dir",
     "datasets_dir",
     "model_dir",
@@ -81,3 +83,8 @@ def results_file(base: Path | None = None) -> Path:
 def overlays_dir(results: Path, protocol: str, variant: str, model: str) -> Path:
     """``<results>/overlays/<protocol>/<variant>/<model>``: one model's saved overlays."""
     return Path(results) / "overlays" / protocol / variant / model
+
+
+def bop19_dir(results: Path) -> Path:
+    """``<results>/bop19``: the BOP19-format results CSVs of ``pvbench evaluate``."""
+    return Path(results) / "bop19"

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +44,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from pvbench import workspace as _workspace
 from pvbench.dataset.atomic import atomic_write_bytes, atomic_write_text
 from pvbench.errors import PvbenchError
 
@@ -75,26 +75,25 @@ FORMAT_VERSION = 1
 CHECKPOINT_FILE = "checkpoint.pt"
 LOG_FILE = "train_log.jsonl"
 MODEL_JSON = "model.json"
-WORKSPACE_ENV = "PVBENCH_WORKSPACE"
+WORKSPACE_ENV = _workspace.ENV
 
 
 # --- the workspace ------------------------------------------------------------------
 
 
 def workspace_root() -> Path:
-    """``$PVBENCH_WORKSPACE`` or ``./workspace``, as an absolute path."""
-    return Path(os.environ.get(WORKSPACE_ENV) or "workspace").expanduser().resolve()
+    """The workspace folder: :func:`pvbench.workspace.root`."""
+    return _workspace.root()
 
 
 def default_model_dir(variant: str, object_names: Sequence[str], profile: str, workspace: Path | None = None) -> Path:
-    """``<workspace>/models/<variant>-<obj1+obj2>-<profile>``."""
-    root = workspace if workspace is not None else workspace_root()
-    return root / "models" / f"{variant}-{'+'.join(object_names)}-{profile}"
+    """``<workspace>/models/<variant>-<obj1+obj2>-<profile>``: :func:`pvbench.workspace.model_dir`."""
+    return _workspace.model_dir(variant, object_names, profile, workspace)
 
 
 def discover_models(workspace: Path | None = None) -> list[Path]:
     """Model folders ``<workspace>/models/*/`` that hold a ``checkpoint.pt``, sorted."""
-    root = (workspace if workspace is not None else workspace_root()) / "models"
+    root = _workspace.models_dir(workspace)
     if not root.is_dir():
         return []
     return sorted(p for p in root.iterdir() if (p / CHECKPOINT_FILE).is_file())

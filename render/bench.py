@@ -16,28 +16,41 @@ and the throughput backend.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--count", type=int, default=120, help="images per throughput run (120)")
-    parser.add_argument("--workers", default="1,2", help="worker counts to time (1,2)")
-    parser.add_argument("--renders", type=int, default=500, help="renders in the memory run (500)")
-    parser.add_argument("--backend", default="egl", help="backend for the throughput runs (egl)")
-    parser.add_argument("--json", type=Path, help="also write the results as JSON")
-    parser.add_argument("--skip-memory", action="store_true")
-    parser.add_argument("--antialias", default="msaa", choices=["msaa", "edges", "none"],
-                        help="object scene's antialiasing (msaa, the render default)")
-    parser.add_argument("--scene", default="object", choices=["object", "robot"], help="scene to time (object)")
-    parser.add_argument("--env", default="land,surface,underwater",
-                        help="robot scene environments to time, comma-separated (land,surface,underwater)")
+@dataclass(frozen=True)
+class RenderBenchOptions:
+    """What ``pvbench bench render`` times (its options, parsed).
+
+    Attributes:
+        count: images per throughput run.
+        workers: worker counts to time.
+        renders: renders in the memory run.
+        backend: backend of the throughput runs.
+        json: also write the results here (None: do not).
+        skip_memory: no memory run.
+        antialias: the object scene's antialiasing.
+        scene: ``"object"`` or ``"robot"``.
+        env: robot scene environments to time.
+    """
+
+    count: int = 120
+    workers: tuple[int, ...] = (1, 2)
+    renders: int = 500
+    backend: str = "egl"
+    json: Path | None = None
+    skip_memory: bool = False
+    antialias: str = "msaa"
+    scene: str = "object"
+    env: tuple[str, ...] = ("land", "surface", "underwater")
 
 
 def bench_config(scene: str = "object", env: str = "land", antialias: str = "msaa"):
@@ -101,15 +114,11 @@ def memory(backend: str, renders: int, scene: str = "object", env: str = "land")
             "growth_mb_after_first_50": round(samples[-1] - samples[0], 1)}
 
 
-def run(args: argparse.Namespace) -> int:
-    from pvbench.errors import PvbenchError
+def run(args: RenderBenchOptions) -> int:
     from pvbench.render import backends
 
     info = backends.resolve(args.backend)
-    try:
-        worker_counts = [int(w) for w in args.workers.split(",")]
-    except ValueError:
-        raise PvbenchError(f"--workers '{args.workers}': expected numbers like 1,2") from None
+    worker_counts = list(args.workers)
     if args.scene == "robot":
         return _run_robot(args, info, worker_counts)
     result = {"renderer": info, "cpu_count": os.cpu_count(), "antialias": args.antialias,
@@ -133,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
     return _finish(args, result)
 
 
-def _finish(args: argparse.Namespace, result: dict) -> int:
+def _finish(args: RenderBenchOptions, result: dict) -> int:
     from pvbench.dataset.atomic import atomic_write_text
 
     if args.json:
@@ -142,15 +151,15 @@ def _finish(args: argparse.Namespace, result: dict) -> int:
     return 0
 
 
-def _run_robot(args: argparse.Namespace, info: dict, worker_counts: list[int]) -> int:
+def _run_robot(args: RenderBenchOptions, info: dict, worker_counts: list[int]) -> int:
     """``--scene robot``: labelled frames per second per environment and worker count."""
     from pvbench.errors import PvbenchError
     from pvbench.render.robot_model import ENVIRONMENTS
 
-    envs = [e.strip() for e in args.env.split(",") if e.strip()]
+    envs = list(args.env)
     unknown = [e for e in envs if e not in ENVIRONMENTS]
     if not envs or unknown:
-        raise PvbenchError(f"--env '{args.env}': unknown environment {', '.join(unknown) or '(none given)'}; "
+        raise PvbenchError(f"--env '{','.join(envs)}': unknown environment {', '.join(unknown) or '(none given)'}; "
                            f"expected some of {', '.join(ENVIRONMENTS)}")
     result = {"renderer": info, "cpu_count": os.cpu_count(), "load_average": list(os.getloadavg()),
               "scene": "robot, 640x480, 1 target (duck), 2 occluders, occlusion 0.4", "throughput": [], "memory": []}

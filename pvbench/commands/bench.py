@@ -1,34 +1,132 @@
 """``pvbench bench <what>``: speed and memory benchmarks.
 
-Each benchmark is a module with ``add_arguments(parser)`` and ``run(args)``;
-``BENCHMARKS`` maps its name to ``(module, help)``.
+Every benchmark's options are declared here (no heavy import); :func:`run`
+parses them into the benchmark's options type and calls its ``run``:
+:class:`pvbench.render.bench.RenderBenchOptions`,
+:class:`pvbench.benchmark.speed_train.TrainBenchOptions`,
+:class:`pvbench.benchmark.speed_vote.VoteBenchOptions`.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
-import sys
+from collections.abc import Callable
+from pathlib import Path
 
-BENCHMARKS: dict[str, tuple[str, str]] = {
-    "render": ("pvbench.render.bench", "rendering throughput and worker memory"),
-    "train": ("pvbench.benchmark.speed_train", "training images/s and forward latency per variant"),
-    "vote": ("pvbench.benchmark.speed_vote", "keypoint voting and PnP time and accuracy"),
+from pvbench.benchmark.speed_vote import DEFAULT_SIZES
+from pvbench.errors import PvbenchError
+
+
+def _list(text: str | None) -> tuple[str, ...] | None:
+    """``"a, b"`` -> ``("a", "b")``; None or empty -> None."""
+    names = tuple(n.strip() for n in (text or "").split(",") if n.strip())
+    return names or None
+
+
+def _ints(text: str, option: str, example: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise PvbenchError(f"{option} '{text}': expected comma-separated whole numbers like {example}") from None
+    if not values:
+        raise PvbenchError(f"{option} '{text}': expected comma-separated whole numbers like {example}")
+    return values
+
+
+# --- render -----------------------------------------------------------------------
+
+
+def _render_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--count", type=int, default=120, help="images per throughput run (120)")
+    parser.add_argument("--workers", default="1,2", help="worker counts to time (1,2)")
+    parser.add_argument("--renders", type=int, default=500, help="renders in the memory run (500)")
+    parser.add_argument("--backend", default="egl", help="backend for the throughput runs (egl)")
+    parser.add_argument("--json", type=Path, help="also write the results as JSON")
+    parser.add_argument("--skip-memory", action="store_true")
+    parser.add_argument("--antialias", default="msaa", choices=["msaa", "edges", "none"],
+                        help="object scene's antialiasing (msaa, the render default)")
+    parser.add_argument("--scene", default="object", choices=["object", "robot"], help="scene to time (object)")
+    parser.add_argument("--env", default="land,surface,underwater",
+                        help="robot scene environments to time, comma-separated (land,surface,underwater)")
+
+
+def _render_run(args: argparse.Namespace) -> int:
+    from pvbench.render.bench import RenderBenchOptions, run
+
+    return run(RenderBenchOptions(
+        count=args.count, workers=_ints(args.workers, "--workers", "1,2"), renders=args.renders,
+        backend=args.backend, json=args.json, skip_memory=args.skip_memory, antialias=args.antialias,
+        scene=args.scene, env=_list(args.env) or (),
+    ))
+
+
+# --- train ------------------------------------------------------------------------
+
+
+def _train_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--quick", action="store_true", help="smoke version: tiny profile, 128x128, one repetition")
+    parser.add_argument("--json", type=Path, help="also write the results to this JSON file")
+    parser.add_argument("--variants", help="comma-separated variants (default: all registered)")
+    parser.add_argument("--profiles", help="comma-separated training profiles (default: all)")
+    parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda[:N]")
+    parser.add_argument("--reps", type=int, default=3, help="timed repetitions per forward measurement (3)")
+    parser.add_argument("--steps", type=int, default=3, help="timed training steps per profile and variant (3)")
+    parser.add_argument("--paper-batch", type=int, default=2,
+                        help="batch of the paper profile on a CPU (2; its own 32 / 20 on a GPU)")
+    parser.add_argument("--no-data", action="store_true", help="skip the data-pipeline measurement")
+
+
+def _train_run(args: argparse.Namespace) -> int:
+    from pvbench.benchmark.speed_train import TrainBenchOptions, run
+
+    run(TrainBenchOptions(
+        quick=args.quick, json=args.json, variants=_list(args.variants), profiles=_list(args.profiles),
+        device=args.device, reps=args.reps, steps=args.steps, paper_batch=args.paper_batch, data=not args.no_data,
+    ))
+    return 0
+
+
+# --- vote -------------------------------------------------------------------------
+
+
+def _vote_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--sizes", default=",".join(map(str, DEFAULT_SIZES)), help="comma-separated mask sizes in pixels (default %(default)s)")
+    parser.add_argument("--repeats", type=int, default=30, help="timed runs per size (default %(default)s)")
+    parser.add_argument("--warmup", type=int, default=3, help="untimed runs per size first (default %(default)s)")
+    parser.add_argument("--noise-deg", type=float, default=3.0, help="angular noise std of the field, degrees (default %(default)s)")
+    parser.add_argument("--outliers", type=float, default=0.2, help="fraction of pixels with random vectors (default %(default)s)")
+    parser.add_argument("--variant", default="pvnet", help="pixel filter: pvnet, pvnet-vc or cos-pvnet (default %(default)s)")
+    parser.add_argument("--ref-hypotheses", type=int, default=4096, help="hypotheses of the exhaustive reference (default %(default)s)")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda (default %(default)s)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's default)")
+    parser.add_argument("--seed", type=int, default=0, help="base seed (default %(default)s)")
+    parser.add_argument("--json", type=Path, metavar="FILE", default=None, help="also write the table as JSON to FILE")
+
+
+def _vote_run(args: argparse.Namespace) -> int:
+    from pvbench.benchmark.speed_vote import VoteBenchOptions, run
+
+    run(VoteBenchOptions(
+        sizes=_ints(args.sizes, "--sizes", "500,2000"), repeats=args.repeats, warmup=args.warmup,
+        noise_deg=args.noise_deg, outliers=args.outliers, variant=args.variant, ref_hypotheses=args.ref_hypotheses,
+        device=args.device, threads=args.threads, seed=args.seed, json=args.json,
+    ))
+    return 0
+
+
+#: name -> (help, declare the options, run).
+BENCHMARKS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
+    "render": ("rendering throughput and worker memory", _render_arguments, _render_run),
+    "train": ("training images/s and forward latency per variant", _train_arguments, _train_run),
+    "vote": ("keypoint voting and PnP time and accuracy", _vote_arguments, _vote_run),
 }
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="benchmark", metavar="BENCHMARK", required=True)
-    # only the chosen benchmark's module is imported (the first name after "bench")
-    args = sys.argv[1:]
-    after = args[args.index("bench") + 1 :] if "bench" in args else []
-    chosen = next((a for a in after if not a.startswith("-")), None)
-    for name, (module, help_) in BENCHMARKS.items():
-        p = sub.add_parser(name, help=help_, description=help_)
-        if name == chosen:
-            importlib.import_module(module).add_arguments(p)
-        p.set_defaults(_bench_module=module)
+    for name, (help_, declare, _) in BENCHMARKS.items():
+        declare(sub.add_parser(name, help=help_, description=help_))
 
 
 def run(args: argparse.Namespace) -> int:
-    return int(importlib.import_module(args._bench_module).run(args) or 0)
+    return int(BENCHMARKS[args.benchmark][2](args) or 0)

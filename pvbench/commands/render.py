@@ -12,13 +12,7 @@ touch the others.
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
-
-
-def workspace() -> Path:
-    """The workspace folder: ``$PVBENCH_WORKSPACE`` or ``./workspace``."""
-    return Path(os.environ.get("PVBENCH_WORKSPACE", "workspace"))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -117,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
     from pvbench.render.backgrounds import make_backgrounds
     from pvbench.render.generate import RenderJob
     from pvbench.render.generate import run as run_job
+    from pvbench.workspace import dataset_dir
 
     cfg = build_config(args)
     if args.backgrounds:
@@ -124,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     splits = [s.strip() for s in args.split.split(",") if s.strip()]
     if args.count < 1:
         raise PvbenchError(f"--count must be >= 1, got {args.count}")
-    out = args.out or workspace() / "datasets" / f"{'-'.join(cfg.objects)}-occ{cfg.occlusion}"
+    out = args.out or dataset_dir(f"{'-'.join(cfg.objects)}-occ{cfg.occlusion}")
     job = RenderJob(cfg, out, {s: args.count for s in splits}, args.workers, args.backend, args.overwrite)
     summary = run_job(job)
     info = summary.renderer

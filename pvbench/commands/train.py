@@ -93,13 +93,16 @@ def _print_list() -> None:
               f"batch {p.batch_size}, {length}, lr {p.lr:g} ({p.lr_schedule}): {p.description}")
 
 
-def default_data(workspace: Path, objects: tuple[str, ...]) -> Path:
+def default_data(workspace: Path | None, objects: tuple[str, ...]) -> Path:
     """The dataset to train on when ``--data`` is not given.
 
     ``pvbench render`` writes ``<workspace>/datasets/<obj1>-<obj2>-occ<x>``: the
-    only folder there, or the only one whose name has every object.
+    only folder there, or the only one whose name has every object. ``workspace``
+    None: :func:`pvbench.workspace.root`.
     """
-    root = workspace / "datasets"
+    from pvbench.workspace import datasets_dir
+
+    root = datasets_dir(workspace)
     found = sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
     if not found:
         raise PvbenchError(f"no --data given and {root} holds no dataset; run pvbench render or pass --data DIR")
@@ -117,7 +120,6 @@ def run(args: argparse.Namespace) -> int:
     if args.list:
         _print_list()
         return 0
-    from pvbench.pvnet.checkpoint import workspace_root
     from pvbench.pvnet.train import TrainOptions, train
 
     objects = tuple(o.strip() for o in args.objects.split(",") if o.strip())
@@ -132,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
         value = getattr(args, name)
         if value is not None and value < (0 if name in ("workers", "checkpoint_every") else 1):
             raise PvbenchError(f"--{name.replace('_', '-')} must be {'>= 0' if name in ('workers', 'checkpoint_every') else 'positive'}, got {value}")
-    data = args.data if args.data is not None else default_data(workspace_root(), objects)
+    data = args.data if args.data is not None else default_data(None, objects)
     opts = TrainOptions(
         variant=args.variant, objects=objects, data=data, split=args.split, profile=args.profile,
         overrides={k: v for k, v in overrides.items() if v is not None}, out=args.out,

@@ -31,6 +31,8 @@ def fake_results(seed: int = 0) -> pd.DataFrame:
                         "pose_found": True, "reason": "", "add_m": err, "adds_m": err, "addss_m": err, "proj_px": 1.0 if ok else 9.0,
                         "re_deg": 1.0, "te_m": 0.01, "kp_err_px": 0.5, "mask_iou": 0.9, "add_pass": ok, "proj_pass": ok,
                         "cm5deg_pass": ok, "net_ms": 50.0, "vote_ms": 2.0, "pnp_ms": 0.5, "other_ms": 1.0, "device": "cpu",
+                        "reference": {"lm": "LINEMOD", "lmo": "LM-O"}[protocol],
+                        "R_est": "1 0 0 0 1 0 0 0 1", "t_est_m": "0.01 -0.02 0.7", "time_s": 0.0535,
                     })
     return pd.DataFrame(rows)
 

@@ -1,0 +1,264 @@
+"""``pvbench evaluate``'s whole run: models x protocols -> results.csv and BOP19 CSVs.
+
+:func:`evaluate_protocols` scores every trained model under
+``<workspace>/models/`` on every protocol that contains its object, plus the
+oracle. Missing test sets are rendered first (:func:`pvbench.workspace.protocol_dir`,
+the same images every time). Rows go to ``<results>/results.csv`` (rows of
+models, objects and protocols evaluated again are replaced, others kept),
+and every method's estimates to ``<results>/bop19/`` (:mod:`pvbench.benchmark.bop19`).
+
+With ``bop_dir`` (a real LINEMOD / LM-O dataset in BOP format) only that set
+is evaluated, unless ``protocols`` names more.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pandas as pd
+
+from pvbench import workspace
+from pvbench.benchmark.protocols import AUTO, Protocol, bop_protocol, parse_protocols, parse_reference
+from pvbench.errors import PvbenchError
+
+__all__ = ["EvaluationSummary", "evaluate_protocols", "parse_reference"]
+
+
+@dataclass
+class EvaluationSummary:
+    """What :func:`evaluate_protocols` did.
+
+    Attributes:
+        rows: the rows of this run (columns :data:`~pvbench.benchmark.results.COLUMNS`).
+        results_file: the results CSV written (this run's rows and the kept older ones).
+        bop19_files: the BOP19 CSVs written.
+        skipped: ``protocol/object (why)`` for what was not evaluated.
+        notes: things the user should know (an unreadable older results file replaced).
+    """
+
+    rows: pd.DataFrame
+    results_file: Path
+    bop19_files: list[Path] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    def report(self) -> str:
+        """Per protocol and model: targets, ADD(-S) %, 2D %, images/s and the share outside the network."""
+        lines = [*(f"note: {n}" for n in self.notes), "",
+                 f"{'protocol':16s} {'method':22s} {'targets':>7s} {'ADD(-S)%':>8s} {'2D%':>6s} {'img/s':>6s} {'outside net':>11s}"]
+        for (protocol, model), g in self.rows.groupby(["protocol", "model"], sort=True):
+            per_image = g.drop_duplicates(["object", "scene_id", "im_id"])
+            total = per_image[["net_ms", "vote_ms", "pnp_ms", "other_ms"]].sum(axis=1).mean()
+            outside = 1 - per_image["net_ms"].mean() / total if total > 0 else float("nan")
+            lines.append(f"{protocol:16s} {model:22s} {len(g):7d} {100 * g['add_pass'].mean():8.1f} "
+                         f"{100 * g['proj_pass'].mean():6.1f} {1000 / total:6.1f} {100 * outside:10.0f}%")
+        lines += [f"skipped: {s}" for s in self.skipped]
+        bop = f"; BOP19 CSVs in {self.bop19_files[0].parent}" if self.bop19_files else ""
+        lines += ["", f"{len(self.rows)} rows -> {self.results_file}{bop}; run `pvbench tables` for the tables"]
+        return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class _Model:
+    folder: Path
+    variant: str
+    objects: tuple[str, ...]
+    ids: dict[str, int]
+
+
+def _select_models(root: Path, variants: Sequence[str] | None) -> list[_Model]:
+    from pvbench.pvnet.checkpoint import discover_models, load_checkpoint
+    from pvbench.pvnet.registry import list_variants
+
+    folders = discover_models(root)
+    if not folders:
+        raise PvbenchError(
+            f"no trained model in {workspace.models_dir(root)}; train one first, e.g. "
+            "`pvbench train --variant pvnet --objects duck --data DIR` (see `pvbench train --help`)"
+        )
+    unknown = [v for v in variants or () if v not in list_variants()]
+    if unknown:
+        raise PvbenchError(f"unknown variant {', '.join(unknown)}; known variants: {', '.join(list_variants())}")
+    models = []
+    for folder in folders:
+        meta = load_checkpoint(folder).meta
+        if not variants or meta.variant in variants:
+            models.append(_Model(folder, meta.variant, tuple(meta.object_names()), {o.name: o.id for o in meta.objects}))
+    if not models:
+        raise PvbenchError(f"no trained model of variant {', '.join(variants or ())} in {workspace.models_dir(root)}")
+    return models
+
+
+def _select_objects(models: list[_Model], objects: Sequence[str] | None) -> list[str]:
+    trained = sorted({o for m in models for o in m.objects})
+    if not objects:
+        return trained
+    chosen = [o.strip().lower() for o in objects if o.strip()]
+    missing = [o for o in chosen if o not in trained]
+    if missing:
+        raise PvbenchError(f"no trained model for {', '.join(missing)}; trained objects: {', '.join(trained) or 'none'}")
+    return chosen
+
+
+def _select_protocols(names: Sequence[str] | None, bop_dir: Path | None, bop_split: str,
+                      bop_reference: str | None) -> list[Protocol]:
+    """The named protocols (all registered ones unless a BOP folder is given), then the BOP folder's."""
+    protocols = parse_protocols(names) if names or bop_dir is None else []
+    if bop_dir is not None:
+        protocols.append(bop_protocol(bop_dir, bop_split, bop_reference))
+    return protocols
+
+
+def _render_protocol_set(protocol: Protocol, obj_name: str, obj_id: int, count: int, root: Path,
+                         workers: int, backend: str, rerender: bool) -> Path:
+    """Render the first ``count`` test images of ``obj_name`` under ``protocol`` (what is missing); the folder."""
+    from pvbench.render.generate import ConfigMismatch, RenderJob
+    from pvbench.render.generate import run as run_render
+
+    out = protocol.dataset_dir(obj_name, root)
+    try:
+        run_render(RenderJob(protocol.render_config(obj_name, obj_id), out, {"test": count}, workers, backend,
+                             overwrite=rerender))
+    except ConfigMismatch as exc:
+        raise PvbenchError(
+            f"protocol '{protocol.name}': the test set of {obj_name} in {out} was rendered with other settings "
+            f"({exc.differences}), by an older pvbench or another backend; pass --rerender to render it again "
+            "(results scored on the old set are not comparable with new ones)"
+        ) from None
+    return out
+
+
+def _scene_available(scene: str) -> bool:
+    from pvbench.render.scenes import SCENES
+
+    return scene in SCENES
+
+
+def _merge(path: Path, rows: pd.DataFrame, notes: list[str]) -> pd.DataFrame:
+    """``rows`` plus the rows of ``path`` for other (protocol, model, object) keys."""
+    from pvbench.benchmark.results import COLUMNS, read_results
+
+    if not path.is_file():
+        return rows
+    try:
+        old = read_results(path)
+    except PvbenchError as exc:
+        notes.append(f"replacing {path}: {exc}")
+        return rows
+    done = set(zip(rows["protocol"], rows["model"], rows["object"]))
+    keep = [key not in done for key in zip(old["protocol"], old["model"], old["object"])]
+    return pd.concat([old[keep][list(COLUMNS)], rows[list(COLUMNS)]], ignore_index=True)
+
+
+def evaluate_protocols(
+    *,
+    variants: Sequence[str] | None = None,
+    objects: Sequence[str] | None = None,
+    protocols: Sequence[str] | None = None,
+    count: int | None = None,
+    bop_dir: Path | None = None,
+    bop_split: str = "test",
+    bop_reference: str | None = AUTO,
+    root: Path | None = None,
+    out: Path | None = None,
+    device: str | None = None,
+    oracle: bool = True,
+    overlays: int = 4,
+    workers: int = 1,
+    backend: str = "auto",
+    rerender: bool = False,
+) -> EvaluationSummary:
+    """Score the trained models (and the oracle) on the protocols; write the results.
+
+    Args:
+        variants, objects, protocols: names to narrow the run to (None: every
+            trained variant and object; every registered protocol, or only the
+            BOP folder's when ``bop_dir`` is given).
+        count: test images per object and protocol (None: the protocol's own).
+        bop_dir, bop_split: a real BOP dataset to evaluate on, and its split.
+        bop_reference: its reference dataset: ``"LINEMOD"``, ``"LM-O"``, None
+            (none) or :data:`~pvbench.benchmark.protocols.AUTO` (from its labels).
+        root: the workspace (None: :func:`pvbench.workspace.root`).
+        out: the results folder (None: :func:`pvbench.workspace.results_dir`).
+        device: where the networks run (None: CUDA when available).
+        oracle: also score the ground-truth-field oracle.
+        overlays: qualitative overlays saved per model and protocol.
+        workers, backend, rerender: for rendering missing test sets
+            (``rerender``: replace a set rendered with other settings).
+
+    Raises:
+        PvbenchError: bad names or numbers, no model, nothing to evaluate.
+    """
+    from pvbench.benchmark.bop19 import write_bop19
+    from pvbench.benchmark.results import write_results
+
+    if count is not None and count < 1:
+        raise PvbenchError(f"--count must be >= 1, got {count}")
+    if overlays < 0:
+        raise PvbenchError(f"--overlays must be >= 0, got {overlays}")
+    if bop_dir is None and bop_reference != AUTO:
+        raise PvbenchError("--bop-reference says which papers' numbers a --bop-dir dataset is tabled beside; give --bop-dir too")
+    root = workspace.root() if root is None else Path(root)
+    out = workspace.results_dir(root) if out is None else Path(out)
+    models = _select_models(root, variants)
+    chosen = _select_objects(models, objects)
+    selected = _select_protocols(protocols, bop_dir, bop_split, bop_reference)
+    explicit = bool(protocols) and bool(objects)
+    all_rows: list[dict] = []
+    skipped: list[str] = []
+    for protocol in selected:
+        if protocol.scene != "object" and not _scene_available(protocol.scene):
+            skipped.append(f"{protocol.name} (the {protocol.scene} scene is not available)")
+            continue
+        all_rows += _evaluate_protocol(protocol, chosen, models, explicit, skipped, count=count, root=root, out=out,
+                                       device=device, oracle=oracle, overlays=overlays, workers=workers,
+                                       backend=backend, rerender=rerender)
+    if not all_rows:
+        raise PvbenchError("nothing was evaluated: " + ("; ".join(skipped) or "no protocol applies to the trained objects"))
+    rows = pd.DataFrame(all_rows)
+    notes: list[str] = []
+    path = out / workspace.results_file(root).name
+    merged = _merge(path, rows, notes)
+    write_results(path, merged)
+    splits = {p.name: p.bop_split for p in selected if p.is_real}
+    bop_files = write_bop19(merged, out, splits, where=path)
+    return EvaluationSummary(rows, path, bop_files, skipped, notes)
+
+
+def _evaluate_protocol(protocol: Protocol, objects: list[str], models: list[_Model], explicit: bool,
+                       skipped: list[str], *, count: int | None, root: Path, out: Path, device: str | None,
+                       oracle: bool, overlays: int, workers: int, backend: str, rerender: bool) -> list[dict]:
+    """Rows of every chosen object under one protocol (``skipped`` gets what does not apply)."""
+    from pvbench.benchmark.evaluate import evaluate
+    from pvbench.dataset.reader import BopDataset
+    from pvbench.objects import LINEMOD_IDS
+    from pvbench.pvnet.predict import Predictor
+
+    present: dict[str, int] = {}
+    if protocol.is_real:
+        real = BopDataset(protocol.bop_dir, protocol.bop_split)
+        present = {real.models.info(i).name: i for i in real.object_ids()}
+    rows: list[dict] = []
+    for obj in objects:
+        obj_id = LINEMOD_IDS.get(obj) or next(m.ids[obj] for m in models if obj in m.ids)
+        if protocol.is_real:
+            if obj not in present:
+                if explicit:
+                    raise PvbenchError(f"{protocol.bop_dir} has no {obj}; it contains: {', '.join(sorted(present))}")
+                skipped.append(f"{protocol.name}/{obj} (not in the dataset)")
+                continue
+            data = real
+        else:
+            if obj not in protocol.objects:
+                if explicit:
+                    protocol.check_object(obj)  # raises with the list of the protocol's objects
+                skipped.append(f"{protocol.name}/{obj} (not in the protocol)")
+                continue
+            folder = _render_protocol_set(protocol, obj, obj_id, count or protocol.count, root, workers, backend, rerender)
+            data = BopDataset(folder, "test")
+        predictors = [(m.variant, m.folder.name, Predictor(m.folder, device=device)) for m in models if obj in m.objects]
+        rows += evaluate(data, obj_id, protocol.name, predictors, oracle=oracle, count=count, results_dir=out,
+                         overlays=overlays, reference=protocol.reference_dataset)
+    return rows
