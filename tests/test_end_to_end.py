@@ -1,8 +1,8 @@
 """The CI profile: render, train every variant (tiny), evaluate, write the tables.
 
-Runs the CLI as a user would, in a fresh workspace. Floors, measured on this
+Runs the CLI as a user would, in a fresh workspace. Floors, measured on a
 2-core machine after the `tiny` profile (8 unoccluded test images of duck,
-in-plane rotations within +-45 degrees, 2026-12-13, session 3): pvnet reached
+in-plane rotations within +-45 degrees): pvnet reached
 mean mask IoU 0.60 and keypoint error 41 px, pvnet-vc 0.36 and 40 px,
 cos-pvnet 0.21 and 81 px. The floors sit at about half the IoU and 1.5-1.7x
 the error. cos-pvnet's depends on the profile's ramp of the pixel-weight loss
@@ -19,6 +19,9 @@ from pathlib import Path
 
 import pytest
 
+from helpers import make_bop_folder, parse_bop19
+
+from pvbench.benchmark.bop19 import ORACLE_METHOD
 from pvbench.benchmark.results import read_results
 
 VARIANTS = ("pvnet", "pvnet-vc", "cos-pvnet")
@@ -102,7 +105,9 @@ def test_evaluate_and_tables_bad_input(workspace, tmp_path):
         assert "Traceback" not in proc.stderr
         return proc.stderr
 
-    assert "unknown protocol 'nope'; known protocols: lm, lmo" in fail("evaluate", "--protocols", "nope")
+    assert "unknown protocol 'nope'; known: lm, lmo" in fail("evaluate", "--protocols", "nope")
+    assert "give --bop-dir too" in fail("evaluate", "--bop-reference", "LM-O")
+    assert "--bop-reference 'ycbv': expected LINEMOD, LM-O, none or auto" in fail("evaluate", "--bop-reference", "ycbv")
     assert "no trained model in" in fail("evaluate", ws=tmp_path / "empty") and "pvbench train" in fail("evaluate", ws=tmp_path / "empty")
     assert "unknown variant" in fail("evaluate", "--variants", "yolo")
     # a real BOP folder (here a small cat-only one) that lacks the trained object
@@ -153,3 +158,84 @@ def test_evaluate_refuses_a_test_set_of_older_settings_until_rerender(workspace,
     assert json.loads((old / "pvbench_manifest.json").read_text())["config"]["max_inplane_deg"] == 180.0  # untouched
     pv(ws, *args, "--rerender")
     assert json.loads((old / "pvbench_manifest.json").read_text())["config"]["max_inplane_deg"] == 45.0
+
+
+def test_bop19_files_follow_the_format_and_match_the_results(workspace):
+    df = read_results(workspace / "results" / "results.csv")
+    folder = workspace / "results" / "bop19"
+    names = sorted(p.name for p in folder.iterdir())
+    assert f"{ORACLE_METHOD}_pvbenchlm-test.csv" in names and f"{ORACLE_METHOD}_pvbenchlmo-test.csv" in names
+    for name in names:
+        method, rest = name.removesuffix(".csv").split("_")
+        dataset, split = rest.split("-")
+        assert split == "test" and dataset in ("pvbenchlm", "pvbenchlmo"), name
+        variant = "oracle" if method == ORACLE_METHOD else method.removeprefix("pvbench-")
+        rows = df[(df["variant"] == variant) & (df["protocol"] == dataset.removeprefix("pvbench")) & df["pose_found"]]
+        got = parse_bop19(folder / name)
+        assert len(got) == len(rows), name
+        merged = got.merge(rows.assign(scene_id=1000 * rows["obj_id"] + rows["scene_id"]), on=["scene_id", "im_id", "obj_id"],
+                           validate="one_to_one")
+        for t_mm, t_m in zip(merged["t_mm"], merged["t_est_m"]):
+            assert abs(t_mm - [1000 * float(v) for v in t_m.split()]).max() < 1e-6
+        assert (abs(merged["time"] - merged["time_s"]) < 1e-6).all()  # one model, one target per image
+
+
+def test_bop_dir_alone_evaluates_that_set_and_its_reference_comes_from_its_content(workspace, tmp_path):
+    """``bop-lm-o`` holds one object per image (LINEMOD-like), ``lm`` several (LM-O-like)."""
+    single = make_bop_folder(tmp_path / "bop-lm-o", [[9], [9]])
+    several = make_bop_folder(tmp_path / "lm", [[9, 6]])
+    out = tmp_path / "res"
+    common = ("--objects", "duck", "--variants", "pvnet", "--out", str(out), "--overlays", "0")
+    pv(workspace, "evaluate", "--bop-dir", str(single), *common)
+    df = read_results(out / "results.csv")
+    assert set(df["protocol"]) == {"bop-bop-lm-o"} and set(df["reference"]) == {"LINEMOD"}
+    assert len(df) == 2 * 4  # pvnet and the oracle on 4 images
+    pv(workspace, "evaluate", "--bop-dir", str(several), "--protocols", "lm", "--count", "2", *common)
+    df = read_results(out / "results.csv")
+    refs = df.groupby("protocol")["reference"].unique().map(list).to_dict()
+    assert refs == {"bop-bop-lm-o": ["LINEMOD"], "bop-lm": ["LM-O"], "lm": ["LINEMOD"]}
+    pv(workspace, "tables", "--results", str(out / "results.csv"), "--quiet")
+    tables = out / "tables"
+    assert "reported: BB8 (robot T.I)" in (tables / "bop-bop-lm-o-proj2d.md").read_text()
+    lmo = (tables / "bop-lm-add.md").read_text()
+    assert "reported: OURS=pvnet-vc (robot T.IV)" in lmo and "real LM-O" in lmo
+    assert (out / "bop19" / f"{ORACLE_METHOD}_lm-test.csv").is_file()  # bop-lm-o: LINEMOD's BOP name
+    assert (out / "bop19" / f"{ORACLE_METHOD}_lmo-test.csv").is_file()  # lm: LM-O's
+    pv(workspace, "evaluate", "--bop-dir", str(several), "--bop-reference", "none", *common)
+    df = read_results(out / "results.csv")
+    assert set(df[df["protocol"] == "bop-lm"]["reference"]) == {""}
+    pv(workspace, "tables", "--results", str(out / "results.csv"), "--quiet")
+    assert "reported:" not in (tables / "bop-lm-add.md").read_text()
+
+
+def _relabel(src: Path, dst: Path, name: str, obj_id: int) -> None:
+    """A copy of the model in ``src`` that says it predicts ``name`` (a second model of the same variant)."""
+    import torch
+
+    ck = torch.load(src / "checkpoint.pt", weights_only=True)
+    ck["meta"]["objects"] = [{"name": name, "id": obj_id}]
+    ck["meta"]["data"] = {k: v for k, v in ck["meta"]["data"].items() if k != "root"}  # keypoints: bundled models
+    dst.mkdir(parents=True)
+    torch.save(ck, dst / "checkpoint.pt")
+
+
+def test_overlays_are_saved_and_gridded_per_model(workspace, tmp_path):
+    import shutil
+
+    import cv2
+
+    ws = tmp_path / "two"
+    shutil.copytree(workspace / "models" / "pvnet-duck-tiny", ws / "models" / "pvnet-duck-tiny")
+    _relabel(workspace / "models" / "pvnet-duck-tiny", ws / "models" / "pvnet-cat-tiny", "cat", 6)
+    shutil.copytree(workspace / "protocols" / "lm" / "duck", ws / "protocols" / "lm" / "duck")
+    pv(ws, "evaluate", "--protocols", "lm", "--count", "2", "--overlays", "2")
+    overlays = ws / "results" / "overlays" / "lm"
+    for model, obj in (("pvnet-duck-tiny", "duck"), ("pvnet-cat-tiny", "cat")):
+        files = sorted((overlays / "pvnet" / model).glob("*.png"))
+        assert len(files) == 2 and all(f.name.startswith(f"{obj}_") for f in files), (model, files)
+    assert len(list((overlays / "oracle" / "oracle").glob("*.png"))) == 4
+    assert not list((overlays / "pvnet").glob("*.png"))
+    pv(ws, "tables", "--quiet")
+    grid = cv2.imread(str(ws / "results" / "figures" / "lm-overlays.png"))
+    assert grid.shape[:2] == (4 * 480, 2 * 640)  # cat and duck rows; oracle and pvnet columns
+    assert grid[480 * 2 + 100 :, 640:].any() and grid[: 480 * 2, 640:].any()  # pvnet found for both objects

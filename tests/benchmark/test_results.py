@@ -1,0 +1,98 @@
+"""results.csv: format 2 (reference, pose, time), format 1 still read, user-facing errors."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from test_tables import fake_results
+
+from pvbench.benchmark.results import (
+    FORMAT_2_COLUMNS,
+    RESULTS_FORMAT,
+    parse_vector,
+    protocol_references,
+    read_results,
+    write_results,
+)
+from pvbench.benchmark.tables import build, write_tables
+from pvbench.errors import PvbenchError
+
+
+def test_write_results_without_a_column_is_a_user_facing_error(tmp_path: Path) -> None:
+    with pytest.raises(PvbenchError, match=r"r\.csv: cannot write results without the columns proj_px, reference"):
+        write_results(tmp_path / "r.csv", fake_results().drop(columns=["proj_px", "reference"]))
+
+
+def test_a_format_1_file_reads_with_the_registered_reference_and_tables_the_same(tmp_path: Path) -> None:
+    new = fake_results()
+    write_results(tmp_path / "new" / "results.csv", new)
+    old = new.drop(columns=list(FORMAT_2_COLUMNS)).assign(results_format=1)
+    (tmp_path / "old").mkdir()
+    old.to_csv(tmp_path / "old" / "results.csv", index=False)
+    df = read_results(tmp_path / "old" / "results.csv")
+    assert dict(zip(df["protocol"], df["reference"])) == {"lm": "LINEMOD", "lmo": "LM-O"}
+    assert (df["R_est"] == "").all() and df["time_s"].isna().all()
+    a = write_tables(tmp_path / "old" / "results.csv")
+    b = write_tables(tmp_path / "new" / "results.csv")
+    assert [p.relative_to(a.out) for p in a.files] == [p.relative_to(b.out) for p in b.files]
+    for pa, pb in zip(a.files, b.files):
+        assert pa.read_bytes() == pb.read_bytes(), pa
+
+
+def test_tables_take_the_reference_from_the_rows_not_the_protocol_name(tmp_path: Path) -> None:
+    df = fake_results()
+    df["protocol"] = df["protocol"].map({"lm": "bop-lm-o", "lmo": "bop-lm"})  # names that mislead
+    df["reference"] = df["protocol"].map({"bop-lm-o": "LINEMOD", "bop-lm": ""})
+    write_results(tmp_path / "results.csv", df)
+    rows = read_results(tmp_path / "results.csv")
+    assert protocol_references(rows) == {"bop-lm": None, "bop-lm-o": "LINEMOD"}
+    build(rows, tmp_path / "out", protocol_references(rows))
+    lmo_named = (tmp_path / "out" / "tables" / "bop-lm-o-proj2d.md").read_text()
+    assert "reported: BB8 (robot T.I)" in lmo_named and "real LINEMOD" in lmo_named and "LM-O" not in lmo_named
+    assert "reported:" not in (tmp_path / "out" / "tables" / "bop-lm-add.md").read_text()
+
+
+def test_rows_of_one_protocol_with_two_references_are_refused(tmp_path: Path) -> None:
+    df = fake_results()
+    df.loc[df.index[:5], "reference"] = "LM-O"
+    write_results(tmp_path / "results.csv", df)
+    with pytest.raises(PvbenchError, match=r"protocol 'lm' has rows with different reference datasets \(LINEMOD, LM-O\)"):
+        write_tables(tmp_path / "results.csv")
+
+
+def test_protocol_order_is_the_registry_then_by_name() -> None:
+    df = pd.DataFrame({"protocol": ["zz", "lmo", "aa", "lm"], "reference": ["", "LM-O", "LINEMOD", "LINEMOD"]})
+    assert list(protocol_references(df)) == ["lm", "lmo", "aa", "zz"]
+
+
+def test_format_2_without_its_columns_and_unknown_formats_are_refused(tmp_path: Path) -> None:
+    p = tmp_path / "r.csv"
+    fake_results().drop(columns=["time_s"]).to_csv(p, index=False)
+    assert RESULTS_FORMAT == 2
+    with pytest.raises(PvbenchError, match="results format 2 without the columns time_s"):
+        read_results(p)
+    fake_results().assign(results_format="x").to_csv(p, index=False)
+    with pytest.raises(PvbenchError, match=r"results format \['x'\]"):
+        read_results(p)
+
+
+def test_parse_vector() -> None:
+    assert parse_vector("1 2 3", 3, "here").tolist() == [1.0, 2.0, 3.0]
+    for bad in ("1 2", "1 2 x", "1 nan 3"):
+        with pytest.raises(PvbenchError, match=f"here: '{bad}' is not 3 space-separated finite numbers"):
+            parse_vector(bad, 3, "here")
+
+
+def test_cli_main_leaves_sys_argv_alone(tmp_path: Path, capsys) -> None:
+    from pvbench.cli import main
+
+    write_results(tmp_path / "results.csv", fake_results())
+    before = list(sys.argv)
+    assert main(["tables", "--results", str(tmp_path / "results.csv"), "--quiet"]) == 0
+    assert sys.argv == before
+    assert "start at" in capsys.readouterr().out
+    assert main(["tables", "--results", str(tmp_path / "none.csv")]) == 2
+    assert "pvbench tables: error: " in capsys.readouterr().err
