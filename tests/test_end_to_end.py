@@ -238,4 +238,5 @@ def test_overlays_are_saved_and_gridded_per_model(workspace, tmp_path):
     pv(ws, "tables", "--quiet")
     grid = cv2.imread(str(ws / "results" / "figures" / "lm-overlays.png"))
     assert grid.shape[:2] == (4 * 480, 2 * 640)  # cat and duck rows; oracle and pvnet columns
-    assert grid[480 * 2 + 100 :, 640:].any() and grid[: 480 * 2, 640:].any()  # pvnet found for both objects
+    for row in range(4):  # every pvnet tile is an overlay (a missing one is black below its label)
+        assert grid[row * 480 + 60 : (row + 1) * 480, 640:].any(), row

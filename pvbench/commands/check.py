@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from pvbench.errors import PvbenchError
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dataset", type=Path, metavar="DIR", help="dataset folder (BOP layout)")
@@ -17,7 +19,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pvbench.dataset.check import CheckConfig, check_dataset
     from pvbench.dataset.reader import list_splits
-    from pvbench.errors import PvbenchError
 
     if args.max_images is not None and args.max_images < 1:
         raise PvbenchError(f"--max-images must be >= 1, got {args.max_images}")

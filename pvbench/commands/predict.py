@@ -12,6 +12,8 @@ import argparse
 import json
 from pathlib import Path
 
+from pvbench.errors import PvbenchError
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("images", nargs="+", type=Path, metavar="IMAGE")
@@ -27,7 +29,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _dataset_context(image: Path):
     """``(BopDataset, ImageLabel)`` when ``image`` lies in a BOP dataset, else None."""
     from pvbench.dataset.reader import BopDataset
-    from pvbench.errors import PvbenchError
 
     parts = image.resolve().parts
     if len(parts) < 5 or parts[-2] not in ("rgb", "gray"):
@@ -49,12 +50,10 @@ def _dataset_context(image: Path):
 
 def run(args: argparse.Namespace) -> int:
     import cv2
-    import numpy as np
 
     from pvbench.dataset.atomic import atomic_write_bytes, atomic_write_text
     from pvbench.dataset.images import read_rgb
     from pvbench.draw import BLUE, GREEN, draw_box, draw_points
-    from pvbench.errors import PvbenchError
     from pvbench.geometry.camera import LINEMOD_CAMERA, parse_intrinsics
     from pvbench.pvnet.predict import Predictor
 

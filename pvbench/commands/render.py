@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from pvbench.errors import PvbenchError
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = __doc__.split("\n\n")[0].split(": ", 1)[1] if __doc__ else None
@@ -48,7 +50,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _range(text: str, name: str, cast=float) -> tuple:
-    from pvbench.errors import PvbenchError
 
     parts = str(text).split(":")
     try:
@@ -62,7 +63,6 @@ def _range(text: str, name: str, cast=float) -> tuple:
 
 def build_config(args: argparse.Namespace):
     """A :class:`~pvbench.render.config.RenderConfig` from the parsed flags."""
-    from pvbench.errors import PvbenchError
     from pvbench.geometry.camera import LINEMOD_CAMERA, parse_intrinsics, parse_size
     from pvbench.occluders import parse_kinds, parse_occlusion
     from pvbench.render.config import RenderConfig
@@ -107,7 +107,6 @@ def build_config(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     from pvbench.dataset.check import CheckConfig, check_dataset
-    from pvbench.errors import PvbenchError
     from pvbench.render.backgrounds import make_backgrounds
     from pvbench.render.generate import RenderJob
     from pvbench.render.generate import run as run_job
