@@ -17,7 +17,9 @@ one line per estimate that has a pose::
   per-object evaluations that repeated it); the oracle runs once per target,
   so its times add up; a method made of several models adds their times.
 
-File names follow BOP: ``METHOD_DATASET-SPLIT.csv``.
+The folder mirrors ``results.csv``: its ``pvbench-*`` files are written
+again from every row after each evaluation, and removed when no row of theirs
+has a pose any more. File names follow BOP: ``METHOD_DATASET-SPLIT.csv``.
 
 * ``METHOD`` (no underscore): ``pvbench-<variant>``, e.g. ``pvbench-cos-pvnet``;
   ``pvbench-<model folder>`` when one variant has several models for one
@@ -148,10 +150,19 @@ def bop19_files(results: pd.DataFrame, splits: Mapping[str, str] | None = None,
 
 def write_bop19(results: pd.DataFrame, results_dir: Path, splits: Mapping[str, str] | None = None,
                 where: str | Path = "results") -> list[Path]:
-    """Write :func:`bop19_files` into :func:`pvbench.workspace.bop19_dir` of ``results_dir``; the paths written."""
+    """Write :func:`bop19_files` into :func:`pvbench.workspace.bop19_dir` of ``results_dir``; the paths written.
+
+    The folder mirrors ``results``: a ``pvbench-*.csv`` file there that
+    ``results`` no longer gives (its rows replaced by rows without a pose) is
+    removed; other files are left alone.
+    """
     out = bop19_dir(results_dir)
+    files = bop19_files(results, splits, where)
+    for stale in sorted(out.glob("pvbench-*_*.csv")) if out.is_dir() else []:
+        if stale.name not in files:
+            stale.unlink()
     written = []
-    for name, text in bop19_files(results, splits, where).items():
+    for name, text in files.items():
         atomic_write_text(out / name, text)
         written.append(out / name)
     return written

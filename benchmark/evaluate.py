@@ -109,6 +109,22 @@ def _pose_matrix(est: _Estimate) -> np.ndarray | None:
     return T
 
 
+def _quality(ds: BopDataset, sample, lab, gt_id: int, est: _Estimate, pts: np.ndarray, n_keypoints: int) -> dict:
+    """The pose errors and pass flags (:func:`score`), the mean keypoint error (px) and the mask IoU of one estimate."""
+    info = ds.models.info(lab.targets[gt_id].obj_id)
+    T_gt = lab.targets[gt_id].T_m2c
+    s = score(est.R if est.ok else None, est.t, T_gt, lab.camera.K, pts, info.diameter, info.symmetric)
+    err = np.linalg.norm(est.keypoints - ds.keypoints_2d(lab, gt_id, n_keypoints), axis=1)
+    kp_err = float(np.nanmean(err)) if np.isfinite(err).any() else np.nan
+    return {**s, "kp_err_px": kp_err, "mask_iou": metrics.mask_iou(est.mask, sample.masks_visib[gt_id])}
+
+
+def _times(timing: dict[str, float], extra_ms: float) -> dict[str, float]:
+    """``net_ms``, ``vote_ms``, ``pnp_ms`` and ``other_ms`` (preparation plus ``extra_ms``) of one estimate."""
+    return {"net_ms": timing.get("network", 0.0), "vote_ms": timing.get("voting", 0.0), "pnp_ms": timing.get("pnp", 0.0),
+            "other_ms": timing.get("prepare", 0.0) + extra_ms}
+
+
 def evaluate(
     ds: BopDataset,
     obj_id: int,
@@ -167,21 +183,15 @@ def evaluate(
                     t_metric = time.perf_counter()
                 else:
                     est = _network_estimate(preds[obj_id], lab.camera.width, lab.camera.height)
-                s = score(est.R if est.ok else None, est.t, t.T_m2c, K, pts, info.diameter, info.symmetric)
-                kp_gt = ds.keypoints_2d(lab, gt_id, len(kp3d) - 1)
-                err = np.linalg.norm(est.keypoints - kp_gt, axis=1)
-                kp_err = float(np.nanmean(err)) if np.isfinite(err).any() else np.nan
-                iou = metrics.mask_iou(est.mask, sample.masks_visib[gt_id])
+                quality = _quality(ds, sample, lab, gt_id, est, pts, len(kp3d) - 1)
                 metric_ms = 1000 * (time.perf_counter() - t_metric)
-                timing = est.timing
                 image_rows.append({
                     "results_format": RESULTS_FORMAT, "pvbench_version": __version__, "variant": variant, "model": model_name,
                     "object": info.name, "obj_id": obj_id, "protocol": protocol, "scene_id": lab.scene_id, "im_id": lab.im_id,
                     "gt_id": gt_id, "symmetric": info.symmetric, "diameter_m": info.diameter,
                     "occlusion": (t.occlusion_measured if t.occlusion_measured is not None else 1.0 - t.visib_fract),
-                    "reason": "" if est.ok else est.reason, **s, "kp_err_px": kp_err, "mask_iou": iou,
-                    "net_ms": timing.get("network", 0.0), "vote_ms": timing.get("voting", 0.0), "pnp_ms": timing.get("pnp", 0.0),
-                    "other_ms": timing.get("prepare", 0.0) + metric_ms + load_ms / len(methods),
+                    "reason": "" if est.ok else est.reason, **quality,
+                    **_times(est.timing, metric_ms + load_ms / len(methods)),
                     "device": str(getattr(predictor, "device", "cpu")),
                     "reference": reference or "",
                     "R_est": format_vector(est.R if est.ok else None), "t_est_m": format_vector(est.t if est.ok else None),

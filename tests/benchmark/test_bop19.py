@@ -108,3 +108,13 @@ def test_several_models_of_one_variant_per_object_get_a_file_each() -> None:
     files = bop19_files(pd.concat([df, twin], ignore_index=True))
     assert "pvbench-pvnet-cat_pvbenchlm-test.csv" in files and "pvbench-pvnet-cat-b_pvbenchlm-test.csv" in files
     assert "pvbench-pvnet_pvbenchlm-test.csv" not in files and "pvbench-cos-pvnet_pvbenchlm-test.csv" in files
+
+
+def test_the_folder_mirrors_the_results(tmp_path: Path) -> None:
+    df = _posed()
+    write_bop19(df, tmp_path)
+    (tmp_path / "bop19" / "mine.csv").write_text("kept\n")
+    lm_only = df[df["protocol"] == "lm"]
+    written = write_bop19(lm_only, tmp_path)
+    assert sorted(p.name for p in (tmp_path / "bop19").iterdir()) == sorted([p.name for p in written] + ["mine.csv"])
+    assert all("pvbenchlm-" in p.name for p in written)
