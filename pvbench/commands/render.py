@@ -12,13 +12,9 @@ touch the others.
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
-
-def workspace() -> Path:
-    """The workspace folder: ``$PVBENCH_WORKSPACE`` or ``./workspace``."""
-    return Path(os.environ.get("PVBENCH_WORKSPACE", "workspace"))
+from pvbench.errors import PvbenchError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -56,7 +52,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _range(text: str, name: str, cast=float) -> tuple:
-    from pvbench.errors import PvbenchError
 
     parts = str(text).split(":")
     try:
@@ -70,7 +65,6 @@ def _range(text: str, name: str, cast=float) -> tuple:
 
 def build_config(args: argparse.Namespace):
     """A :class:`~pvbench.render.config.RenderConfig` from the parsed flags."""
-    from pvbench.errors import PvbenchError
     from pvbench.geometry.camera import LINEMOD_CAMERA, parse_intrinsics, parse_size
     from pvbench.occluders import parse_kinds, parse_occlusion
     from pvbench.render.config import RenderConfig
@@ -115,10 +109,10 @@ def build_config(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     from pvbench.dataset.check import CheckConfig, check_dataset
-    from pvbench.errors import PvbenchError
     from pvbench.render.backgrounds import make_backgrounds
     from pvbench.render.generate import RenderJob
     from pvbench.render.generate import run as run_job
+    from pvbench.workspace import dataset_dir
 
     cfg = build_config(args)
     if args.backgrounds:
@@ -126,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     splits = [s.strip() for s in args.split.split(",") if s.strip()]
     if args.count < 1:
         raise PvbenchError(f"--count must be >= 1, got {args.count}")
-    out = args.out or workspace() / "datasets" / f"{'-'.join(cfg.objects)}-occ{cfg.occlusion}"
+    out = args.out or dataset_dir(f"{'-'.join(cfg.objects)}-occ{cfg.occlusion}")
     job = RenderJob(cfg, out, {s: args.count for s in splits}, args.workers, args.backend, args.overwrite)
     summary = run_job(job)
     info = summary.renderer
