@@ -23,7 +23,7 @@ It is written atomically (a temporary file in the same folder, then
 
 Layout of the saved dict::
 
-    {"format": "pvbench.pvnet.checkpoint", "format_version": 1,
+    {"format": "pvbench.pvnet.checkpoint", "format_version": 2,
      "meta": {...CheckpointMeta.to_dict()...},
      "model": state_dict, "optimizer": state_dict or None}
 
@@ -71,7 +71,9 @@ __all__ = [
 ]
 
 CHECKPOINT_FORMAT = "pvbench.pvnet.checkpoint"
-FORMAT_VERSION = 1
+#: 2: the decoder's last stages keep at least 32 channels (and the head's outputs);
+#: version-1 networks had narrower heads below width 1 and must be retrained.
+FORMAT_VERSION = 2
 CHECKPOINT_FILE = "checkpoint.pt"
 LOG_FILE = "train_log.jsonl"
 MODEL_JSON = "model.json"
@@ -277,7 +279,9 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise PvbenchError(f"{path}: not a pvbench PVNet checkpoint (no 'format': '{CHECKPOINT_FORMAT}' entry)")
     version = raw.get("format_version")
     if version != FORMAT_VERSION:
-        raise PvbenchError(f"{path}: checkpoint format version {version!r}; this pvbench reads {FORMAT_VERSION}")
+        hint = ("; its network predates the 32-channel head floor: train it again with this pvbench"
+                if version == 1 else "")
+        raise PvbenchError(f"{path}: checkpoint format version {version!r}; this pvbench reads {FORMAT_VERSION}{hint}")
     if not isinstance(raw.get("model"), Mapping) or not all(isinstance(v, Tensor) for v in raw["model"].values()):
         raise PvbenchError(f"{path}: checkpoint has no model state dict")
     if not isinstance(raw.get("meta"), Mapping):

@@ -13,8 +13,15 @@ the ``H/8 x W/8`` encoder output to ``H x W``. As in PVNet, the five are
 3. concat with the stride-4 skip (stage 2, ``64w``), 3x3 conv -> ``64w``,
    upsample x2 to ``H/2``;
 4. concat with the stride-2 skip (stage 1 before max-pool, ``64w``), 3x3 conv
-   -> ``32w``, upsample x2 to ``H``;
-5. concat with the input image, 3x3 conv -> ``32w``.
+   -> ``max(32w, HEAD_MIN_CHANNELS)``, upsample x2 to ``H``;
+5. concat with the input image, 3x3 conv -> ``max(32w, HEAD_MIN_CHANNELS,
+   head outputs)``.
+
+The last two stages never narrow below 32 channels (as clean-pvnet keeps
+them whatever the width), nor below the head's output count: a 1x1 head
+reading fewer features than it writes makes the 2K vector channels linear
+functions of fewer features, a rank limit that costs accuracy at every width
+below 1.
 
 Each of 2-5 is conv (no bias), BN, LeakyReLU(0.1). Upsampling is bilinear with
 ``align_corners=False`` to the exact size of the next skip. The 1x1 output
@@ -29,9 +36,11 @@ from torch import Tensor, nn
 
 from .resnet import scaled_channels
 
-__all__ = ["PVNetDecoder", "conv_bn_act", "pvnet_bottleneck"]
+__all__ = ["HEAD_MIN_CHANNELS", "PVNetDecoder", "conv_bn_act", "pvnet_bottleneck"]
 
 LEAKY_SLOPE = 0.1
+#: The fewest channels of the decoder's last two stages, whatever the width.
+HEAD_MIN_CHANNELS = 32
 
 
 def conv_bn_act(
@@ -68,6 +77,8 @@ class PVNetDecoder(nn.Module):
         c_s8, c_s4, c_s2: channels of the encoder skips at strides 8, 4, 2.
         c_image: channels of the input image.
         width: channel multiplier for the decoder (128/64/32/32 at 1.0).
+        head_outputs: channels the 1x1 head after the decoder writes; the
+            last stage has at least that many.
 
     ``forward(deep, s8, s4, s2, image)`` with ``deep`` and ``s8`` of size
     ``(H/8, W/8)``, ``s4`` ``(H/4, W/4)``, ``s2`` ``(H/2, W/2)``, ``image``
@@ -75,10 +86,13 @@ class PVNetDecoder(nn.Module):
     """
 
     def __init__(
-        self, c_deep: int, c_s8: int, c_s4: int, c_s2: int, c_image: int, width: float = 1.0
+        self, c_deep: int, c_s8: int, c_s4: int, c_s2: int, c_image: int, width: float = 1.0,
+        head_outputs: int = 0,
     ) -> None:
         super().__init__()
         d8, d4, d2, d1 = (scaled_channels(c, width) for c in (128, 64, 32, 32))
+        d2 = max(d2, HEAD_MIN_CHANNELS)
+        d1 = max(d1, HEAD_MIN_CHANNELS, head_outputs)
         self.fuse8 = conv_bn_act(c_deep + c_s8, d8, leaky=True)
         self.fuse4 = conv_bn_act(d8 + c_s4, d4, leaky=True)
         self.fuse2 = conv_bn_act(d4 + c_s2, d2, leaky=True)

@@ -140,6 +140,7 @@ class VotingNet(nn.Module):
             enc.s2_channels,
             config.in_channels,
             config.width,
+            head_outputs=sum(self.split_sizes),
         )
         self.refine: nn.Module = refine(self.decoder.out_channels) if refine else nn.Identity()
         self.head = nn.Conv2d(self.decoder.out_channels, sum(self.split_sizes), 1)

@@ -94,8 +94,9 @@ class VotingConfig:
     Attributes:
         n_hypotheses: hypotheses drawn per keypoint and round (PVNet: 128).
         max_pixels: voting pixels per keypoint sampled to draw and score
-            hypotheses; ``None``: all. Default 1024: the winner only needs an
-            estimate of the inlier ratios.
+            hypotheses; ``None``: all (PVNet). Default 4096: every pixel of a
+            mask up to that size, as PVNet; beyond it a sample, which keeps a
+            30,000-pixel mask at about 7 ms instead of 50 (``docs/voting.md``).
         max_refine_pixels: most mask pixels in the pool (a systematic sample
             beyond it) that the last refinement step and the inlier counts
             use; ``None``: all (PVNet: 30,000).
@@ -107,8 +108,9 @@ class VotingConfig:
             (PVNet: 5).
         refine_iterations: least-squares steps from the winner, each with the
             inliers of the previous estimate: all but the last on the scoring
-            sample, the last on the pool. 1 is PVNet's single step; 0 keeps
-            the winning hypothesis.
+            sample, the last on the pool. 1 (default) is PVNet's single step;
+            0 keeps the winning hypothesis. More steps amplify the inward bias
+            that ray intersections have for keypoints outside the mask.
         parallel_eps: a pair of rays whose unit vectors' cross product is at
             most this makes no hypothesis.
         cov_min_score_ratio: hypotheses scoring under this fraction of the best
@@ -129,13 +131,13 @@ class VotingConfig:
     """
 
     n_hypotheses: int = 128
-    max_pixels: int | None = 1024
+    max_pixels: int | None = 4096
     max_refine_pixels: int | None = 30000
     inlier_threshold: float = 0.99
     confidence: float = 0.99
     max_rounds: int = 20
     min_pixels: int = 5
-    refine_iterations: int = 2
+    refine_iterations: int = 1
     parallel_eps: float = 1e-6
     cov_min_score_ratio: float = 0.5
     vc_conf_threshold: float = 0.5

@@ -260,3 +260,19 @@ def test_channels_last_layout_gives_the_nchw_outputs(name: str) -> None:
     for k in a:
         assert a[k].stride() == b[k].stride()  # channel slices of an NCHW tensor, as without it
         torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("profile", PROFILES.names())
+@pytest.mark.parametrize("name", VARIANTS)
+@pytest.mark.parametrize("num_classes", [1, 2])
+def test_head_reads_at_least_as_many_channels_as_it_writes(name: str, profile: str, num_classes: int) -> None:
+    """At every profile's width (and narrower), the 1x1 head reads >= max(32, its outputs) channels."""
+    prof = PROFILES.get(profile).for_variant(name)
+    options = dict(prof.model_options) if getattr(prof, "model_options", None) else {}
+    for width in sorted({prof.width, 0.25, 0.125}):
+        model = create_model(name, width=width, num_keypoints=9, num_classes=num_classes, **options)
+        head = model.head
+        assert isinstance(head, nn.Conv2d) and head.kernel_size == (1, 1)
+        assert head.in_channels >= max(32, head.out_channels), (
+            f"{name} at width {width} ({profile}): head reads {head.in_channels}, writes {head.out_channels}"
+        )

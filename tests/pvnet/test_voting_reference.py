@@ -77,7 +77,7 @@ def reference_pvnet(mask: np.ndarray, vertex: np.ndarray, seed: int, n_hyp: int 
 @pytest.mark.parametrize("noise_deg, outliers", [(5.0, 0.0), (10.0, 0.0), (10.0, 0.2)])
 def test_default_voting_no_worse_than_pvnet_reference(noise_deg: float, outliers: float) -> None:
     ours, ref = [], []
-    for seed in range(4):
+    for seed in range(12):
         mask, vertex = _field(noise_deg, outliers, seed)
         votes = vote_keypoints(torch.from_numpy(mask), torch.from_numpy(vertex), None, VotingConfig(),
                                torch.Generator().manual_seed(seed))
