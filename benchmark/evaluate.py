@@ -70,7 +70,8 @@ def _overlay(rgb, K, T_gt, T_pred, corners) -> bytes:
 class _Estimate:
     """One method's estimate of one target.
 
-    ``R``: (3, 3), ``t``: (3,) metres (meaningful when ``ok``); ``keypoints``:
+    ``R``: (3, 3), ``t``: (3,) metres, None without a pose; ``ok``: the pose
+    also passed the reprojection bound (a diagnostic, every pose is scored); ``keypoints``:
     (K, 2) px; ``mask``: (H, W) bool at the image's size; ``timing``: ms by
     stage (``network``, ``voting``, ``pnp``, ``prepare``).
     """
@@ -101,8 +102,12 @@ def _network_estimate(p, width: int, height: int) -> _Estimate:
     return _Estimate(p.R, p.t, p.ok, p.reason, p.keypoints, mask, p.timings_ms)
 
 
+def _has_pose(est: _Estimate) -> bool:
+    return est.R is not None and est.t is not None
+
+
 def _pose_matrix(est: _Estimate) -> np.ndarray | None:
-    if not est.ok:
+    if not _has_pose(est):
         return None
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = est.R, est.t
@@ -113,10 +118,19 @@ def _quality(ds: BopDataset, sample, lab, gt_id: int, est: _Estimate, pts: np.nd
     """The pose errors and pass flags (:func:`score`), the mean keypoint error (px) and the mask IoU of one estimate."""
     info = ds.models.info(lab.targets[gt_id].obj_id)
     T_gt = lab.targets[gt_id].T_m2c
-    s = score(est.R if est.ok else None, est.t, T_gt, lab.camera.K, pts, info.diameter, info.symmetric)
+    s = score(est.R if _has_pose(est) else None, est.t, T_gt, lab.camera.K, pts, info.diameter, info.symmetric)
     err = np.linalg.norm(est.keypoints - ds.keypoints_2d(lab, gt_id, n_keypoints), axis=1)
     kp_err = float(np.nanmean(err)) if np.isfinite(err).any() else np.nan
     return {**s, "kp_err_px": kp_err, "mask_iou": metrics.mask_iou(est.mask, sample.masks_visib[gt_id])}
+
+
+def _labels(predictor) -> dict:
+    """``filter``, ``method``, ``train_seed`` and ``model_notes`` of a row (``predictor`` None: the oracle)."""
+    if predictor is None:
+        return {"filter": "plain", "method": "oracle", "train_seed": None, "model_notes": ""}
+    return {"filter": predictor.filter.name, "method": predictor.method,
+            "train_seed": predictor.meta.train_config.get("seed"),
+            "model_notes": "; ".join(predictor.meta.extra.get("deviations") or [])}
 
 
 def _times(timing: dict[str, float], extra_ms: float) -> dict[str, float]:
@@ -190,14 +204,17 @@ def evaluate(
                     "object": info.name, "obj_id": obj_id, "protocol": protocol, "scene_id": lab.scene_id, "im_id": lab.im_id,
                     "gt_id": gt_id, "symmetric": info.symmetric, "diameter_m": info.diameter,
                     "occlusion": (t.occlusion_measured if t.occlusion_measured is not None else 1.0 - t.visib_fract),
-                    "reason": "" if est.ok else est.reason, **quality,
+                    "reason": "" if est.ok else est.reason, "pose_accepted": bool(est.ok), **quality,
                     **_times(est.timing, metric_ms + load_ms / len(methods)),
                     "device": str(getattr(predictor, "device", "cpu")),
                     "reference": reference or "",
-                    "R_est": format_vector(est.R if est.ok else None), "t_est_m": format_vector(est.t if est.ok else None),
+                    "R_est": format_vector(est.R if _has_pose(est) else None),
+                    "t_est_m": format_vector(est.t if _has_pose(est) else None),
+                    **_labels(predictor),
                 })
                 key = (variant, model_name)
-                if results_dir is not None and saved.get(key, 0) < overlays:
+                ablation = predictor is not None and "/" in predictor.method  # another filter: same network
+                if results_dir is not None and not ablation and saved.get(key, 0) < overlays:
                     name = f"{info.name}_{lab.scene_id:06d}_{lab.im_id:06d}_{gt_id}.png"
                     folder = overlays_dir(results_dir, protocol, variant, model_name)
                     atomic_write_bytes(folder / name, _overlay(sample.rgb, K, t.T_m2c, _pose_matrix(est), mesh.corners))

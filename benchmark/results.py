@@ -10,6 +10,17 @@ Format 2 added :data:`FORMAT_2_COLUMNS` (the protocol's reference dataset, the
 estimated pose and the method's time per image). A format-1 file is still
 read: its rows get the reference dataset of their protocol as registered
 (none for a protocol that is not registered), no pose and no time.
+
+Format 3 added :data:`FORMAT_3_COLUMNS`: every finite pose in front of the
+camera is scored (``pose_found``), and whether it also passed the
+reprojection bound is the diagnostic ``pose_accepted``; ``filter`` is the pixel
+filter the votes used, ``method`` the row's label in the tables (the variant,
+``variant/filter`` when voted with another variant's filter, ``variant+strategy``
+when trained with another strategy than the variant's own) and ``train_seed``
+the model's training seed, ``model_notes`` where its training departs from its
+papers (a table footnote). Older rows read with ``pose_accepted = pose_found``
+(their only poses were accepted ones), an empty ``filter`` and ``method`` (the
+tables then label by variant, as before) and no seed.
 """
 
 from __future__ import annotations
@@ -23,9 +34,9 @@ import pandas as pd
 from pvbench.dataset.atomic import atomic_write_text
 from pvbench.errors import PvbenchError
 
-RESULTS_FORMAT = 2
+RESULTS_FORMAT = 3
 #: The formats :func:`read_results` reads.
-READABLE_FORMATS = (1, 2)
+READABLE_FORMATS = (1, 2, 3)
 
 #: Columns and their meaning.
 COLUMNS: dict[str, str] = {
@@ -42,8 +53,9 @@ COLUMNS: dict[str, str] = {
     "symmetric": "scored with ADD-S",
     "diameter_m": "model diameter (m)",
     "occlusion": "measured occlusion of the target (1 - visib_fract)",
-    "pose_found": "a pose passed the PnP checks",
-    "reason": "why there is no pose (empty when found)",
+    "pose_found": "a finite pose in front of the camera: scored",
+    "reason": "why there is no pose, or why it was not accepted (empty when accepted)",
+    "pose_accepted": "the pose also passed the reprojection bound (a diagnostic: every pose is scored)",
     "add_m": "ADD error (m)",
     "adds_m": "ADD-S error (m)",
     "addss_m": "the error the object is scored with: ADD-S if symmetric, else ADD (m)",
@@ -64,11 +76,17 @@ COLUMNS: dict[str, str] = {
     "R_est": "estimated rotation, model to camera: 9 numbers, row-major, space-separated (empty without a pose)",
     "t_est_m": "estimated translation, model to camera: 3 numbers in metres, space-separated (empty without a pose)",
     "time_s": "wall time of the method on the image (network or oracle, voting, PnP), s; empty when unknown",
+    "filter": "the pixel filter the votes used (plain, pvnet-vc, cos-pvnet)",
+    "method": "the label in the tables: variant, variant/filter (another filter), variant+strategy (another training)",
+    "train_seed": "the model's training seed (empty for the oracle)",
+    "model_notes": "where the model's training departs from its papers ('; '-separated), e.g. no ImageNet weights",
 }
 
 #: The columns format 1 lacks.
 FORMAT_2_COLUMNS: tuple[str, ...] = ("reference", "R_est", "t_est_m", "time_s")
-_TEXT_COLUMNS = ("reason", "reference", "R_est", "t_est_m")
+#: The columns formats 1 and 2 lack.
+FORMAT_3_COLUMNS: tuple[str, ...] = ("pose_accepted", "filter", "method", "train_seed", "model_notes")
+_TEXT_COLUMNS = ("reason", "reference", "R_est", "t_est_m", "filter", "method", "model_notes")
 
 
 def format_vector(values: np.ndarray | None) -> str:
@@ -111,7 +129,7 @@ def read_results(path: str | Path) -> pd.DataFrame:
         df = pd.read_csv(path, keep_default_na=True)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise PvbenchError(f"{path}: not a readable results CSV ({exc})") from None
-    missing = [c for c in COLUMNS if c not in df.columns and c not in FORMAT_2_COLUMNS]
+    missing = [c for c in COLUMNS if c not in df.columns and c not in FORMAT_2_COLUMNS + FORMAT_3_COLUMNS]
     if missing:
         raise PvbenchError(f"{path}: missing columns {', '.join(missing)}; expected the columns pvbench evaluate writes")
     try:
@@ -124,19 +142,24 @@ def read_results(path: str | Path) -> pd.DataFrame:
             f"{path}: results format {formats} (pvbench {versions}) is not one this pvbench "
             f"reads ({', '.join(map(str, READABLE_FORMATS))}); re-run `pvbench evaluate`"
         )
-    newer = [c for c in FORMAT_2_COLUMNS if c not in df.columns]
-    if newer and max(formats) >= 2:
-        raise PvbenchError(f"{path}: results format 2 without the columns {', '.join(newer)}")
+    for version, added in ((2, FORMAT_2_COLUMNS), (3, FORMAT_3_COLUMNS)):
+        lacking = [c for c in added if c not in df.columns]
+        if lacking and max(formats) >= version:
+            raise PvbenchError(f"{path}: results format {max(formats)} without the columns {', '.join(lacking)}")
+    newer = [c for c in FORMAT_2_COLUMNS + FORMAT_3_COLUMNS if c not in df.columns]
     for c in newer:
         df[c] = np.nan
     old = pd.to_numeric(df["results_format"], errors="coerce") == 1
     for c in _TEXT_COLUMNS:
         df[c] = df[c].astype(object).where(df[c].notna(), "").astype(str)
     df["time_s"] = pd.to_numeric(df["time_s"], errors="coerce")
+    df["train_seed"] = pd.to_numeric(df["train_seed"], errors="coerce")
     unset = old & (df["reference"] == "")
     if unset.any():
         df.loc[unset, "reference"] = df.loc[unset, "protocol"].map(_registered_reference)
-    for c in ("pose_found", "add_pass", "proj_pass", "cm5deg_pass", "symmetric"):
+    if "pose_accepted" in newer:
+        df["pose_accepted"] = df["pose_found"]
+    for c in ("pose_found", "pose_accepted", "add_pass", "proj_pass", "cm5deg_pass", "symmetric"):
         df[c] = df[c].astype(str).str.lower().isin(["true", "1"])
     return df
 

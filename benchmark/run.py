@@ -130,6 +130,35 @@ def _render_protocol_set(protocol: Protocol, obj_name: str, obj_id: int, count: 
     return out
 
 
+def _check_filters(pixel_filter: str | None, also: Sequence[str]) -> tuple[str | None, tuple[str, ...]]:
+    """Validated ``(override, ablation filters)``: registered pixel-filter names."""
+    from pvbench.pvnet.filters import PIXEL_FILTERS
+
+    names = [n for n in (pixel_filter, *also) if n]
+    unknown = [n for n in names if n not in PIXEL_FILTERS]
+    if unknown:
+        raise PvbenchError(f"unknown pixel filter {', '.join(unknown)}; known: {', '.join(PIXEL_FILTERS)}")
+    return pixel_filter, tuple(dict.fromkeys(n for n in also if n))
+
+
+def _predictors(folder: Path, device: str | None, pixel_filter: str | None, also: tuple[str, ...]) -> list:
+    """The model's predictor (its own filter, or ``pixel_filter``), then one per ablation filter it supports."""
+    from pvbench.pvnet.predict import Predictor
+
+    from pvbench.pvnet.filters import PIXEL_FILTERS
+
+    main = Predictor(folder, device=device, pixel_filter=pixel_filter)
+    out = [main]
+    has_conf = getattr(main.model, "conf_range", None) is not None
+    for name in also:
+        if name == main.filter.name:
+            continue
+        if PIXEL_FILTERS.get(name).needs_conf and not has_conf:
+            continue
+        out.append(Predictor(folder, device=device, pixel_filter=name))
+    return out
+
+
 def _scene_available(scene: str) -> bool:
     from pvbench.render.scenes import SCENES
 
@@ -169,6 +198,8 @@ def evaluate_protocols(
     workers: int = 1,
     backend: str = "auto",
     rerender: bool = False,
+    pixel_filter: str | None = None,
+    also_filters: Sequence[str] = ("plain",),
 ) -> EvaluationSummary:
     """Score the trained models (and the oracle) on the protocols; write the results.
 
@@ -187,6 +218,11 @@ def evaluate_protocols(
         overlays: qualitative overlays saved per model and protocol.
         workers, backend, rerender: for rendering missing test sets
             (``rerender``: replace a set rendered with other settings).
+        pixel_filter: vote every model with this pixel filter instead of its
+            variant's own (rows labelled ``variant/filter``).
+        also_filters: ablation rows: each model is also scored with each of
+            these filters that differs from the one it votes with and that its
+            outputs support (``pvnet-vc/plain``: the same network, every pixel voting).
 
     Raises:
         PvbenchError: bad names or numbers, no model, nothing to evaluate.
@@ -205,6 +241,7 @@ def evaluate_protocols(
     models = _select_models(root, variants)
     chosen = _select_objects(models, objects)
     selected = _select_protocols(protocols, bop_dir, bop_split, bop_reference)
+    filters = _check_filters(pixel_filter, also_filters)
     explicit = bool(protocols) and bool(objects)
     all_rows: list[dict] = []
     skipped: list[str] = []
@@ -214,7 +251,7 @@ def evaluate_protocols(
             continue
         all_rows += _evaluate_protocol(protocol, chosen, models, explicit, skipped, count=count, root=root, out=out,
                                        device=device, oracle=oracle, overlays=overlays, workers=workers,
-                                       backend=backend, rerender=rerender)
+                                       backend=backend, rerender=rerender, filters=filters)
     if not all_rows:
         raise PvbenchError("nothing was evaluated: " + ("; ".join(skipped) or "no protocol applies to the trained objects"))
     rows = pd.DataFrame(all_rows)
@@ -229,12 +266,12 @@ def evaluate_protocols(
 
 def _evaluate_protocol(protocol: Protocol, objects: list[str], models: list[_Model], explicit: bool,
                        skipped: list[str], *, count: int | None, root: Path, out: Path, device: str | None,
-                       oracle: bool, overlays: int, workers: int, backend: str, rerender: bool) -> list[dict]:
+                       oracle: bool, overlays: int, workers: int, backend: str, rerender: bool,
+                       filters: tuple[str | None, tuple[str, ...]] = (None, ())) -> list[dict]:
     """Rows of every chosen object under one protocol (``skipped`` gets what does not apply)."""
     from pvbench.benchmark.evaluate import evaluate
     from pvbench.dataset.reader import BopDataset
     from pvbench.objects import LINEMOD_IDS
-    from pvbench.pvnet.predict import Predictor
 
     present: dict[str, int] = {}
     if protocol.is_real:
@@ -258,7 +295,8 @@ def _evaluate_protocol(protocol: Protocol, objects: list[str], models: list[_Mod
                 continue
             folder = _render_protocol_set(protocol, obj, obj_id, count or protocol.count, root, workers, backend, rerender)
             data = BopDataset(folder, "test")
-        predictors = [(m.variant, m.folder.name, Predictor(m.folder, device=device)) for m in models if obj in m.objects]
+        predictors = [(m.variant, m.folder.name, p) for m in models if obj in m.objects
+                      for p in _predictors(m.folder, device, *filters)]
         rows += evaluate(data, obj_id, protocol.name, predictors, oracle=oracle, count=count, results_dir=out,
                          overlays=overlays, reference=protocol.reference_dataset)
     return rows

@@ -105,10 +105,18 @@ def _objects(df: pd.DataFrame) -> list[str]:
 
 
 def _method_column(df: pd.DataFrame) -> pd.DataFrame:
-    """``method`` = the variant, or the model folder when a variant has several models per object."""
+    """``method``: the label evaluate wrote (the variant, ``variant/filter``,
+    ``variant+strategy``), or for older rows the variant; the model folder
+    joins it when one label has several models per object."""
     df = df.copy()
-    several = df.groupby(["variant", "object", "protocol"])["model"].nunique().max() > 1
-    df["method"] = df["model"] if several else df["variant"]
+    given = df["method"].astype(str) if "method" in df.columns else pd.Series("", index=df.index)
+    label = given.where(given != "", df["variant"])
+    several = df.assign(_label=label).groupby(["_label", "object", "protocol"])["model"].nunique().max() > 1
+    if several:
+        legacy = given == ""
+        label = label.where(~legacy, df["model"])
+        label = label.where(legacy, label + "@" + df["model"])
+    df["method"] = label
     df.loc[df["variant"] == "oracle", "method"] = "oracle"
     return df
 
@@ -197,7 +205,19 @@ def accuracy_table(df: pd.DataFrame, protocol: str, ref_dataset: str | None, met
     notes = ["measured: % of targets passing, 95% bootstrap CI in brackets; 'mean' is the mean over objects."]
     if refs:
         notes.append(f"reported: the papers' own numbers on the real {ref_dataset} dataset, for reference only (not comparable data; no means are mixed).")
+    notes += method_notes(sub, methods)
     return Table(f"{protocol}-{key}", f"{protocol}: {label}, % of targets", header, rows, notes, long)
+
+
+def method_notes(sub: pd.DataFrame, methods: list[str]) -> list[str]:
+    """One footnote per method whose models depart from their papers (the rows' ``model_notes``)."""
+    if "model_notes" not in sub.columns:
+        return []
+    out = []
+    for m in methods:
+        texts = sorted({t for v in sub.loc[sub["method"] == m, "model_notes"].astype(str) for t in v.split("; ") if t})
+        out += [f"{m}: {t}." for t in texts]
+    return out
 
 
 _TARGET_KEYS = ["object", "scene_id", "im_id", "gt_id"]

@@ -18,10 +18,14 @@ The LM is pvbench's own (numpy, 6 parameters): the state is ``(R, t)``; a step
 ``(omega, dt)`` updates ``R <- Rodrigues(omega) R``, ``t <- t + dt``, with the
 analytic Jacobian of the pinhole projection; damping ``lambda * diag(J^T J)``.
 
-A pose is accepted (``PoseResult.ok``) only when it is finite, every 3D
-keypoint and the object centre (the model origin) are at least
-``min_depth_m`` in front of the camera, and the RMS reprojection error of the
-keypoints used is at most ``max_reproj_error_px``. Degenerate inputs are
+A pose exists (``PoseResult.has_pose``, ``R`` and ``t`` set) when it is
+finite and every 3D keypoint and the object centre (the model origin) are at
+least ``min_depth_m`` in front of the camera; such a pose is scored, as PVNet
+and bop_toolkit score every estimate. It is also *accepted*
+(``PoseResult.ok``) when the RMS reprojection error of the keypoints used is
+at most ``max_reproj_error_px``: a diagnostic verdict (the uncertainty-driven
+PnP may rightly down-weight one bad keypoint and leave a large unweighted
+RMS), kept with its reason but not a reason to drop the pose. Degenerate inputs are
 rejected *before* OpenCV is called: fewer than 4 usable keypoints, fewer than 4
 distinct 3D points, collinear 3D points, or collinear 2D points (OpenCV's EPnP
 reports success on collinear points with reprojection errors in the thousands
@@ -117,10 +121,11 @@ class PoseResult:
     """A pose, or "no pose" with the reason.
 
     Attributes:
-        ok: whether a pose was accepted.
-        R: ``(3, 3)`` float64 rotation (model to camera), ``None`` when not ok.
-        t: ``(3,)`` float64 translation in the 3D keypoints' unit (metres), ``None`` when not ok.
-        reason: ``""`` when ok, else why there is no pose.
+        ok: whether a pose was accepted (every check, the reprojection bound included).
+        R: ``(3, 3)`` float64 rotation (model to camera), ``None`` without a
+            pose; set for a pose rejected only by the reprojection bound.
+        t: ``(3,)`` float64 translation in the 3D keypoints' unit (metres), as ``R``.
+        reason: ``""`` when ok, else why there is no pose or why it was not accepted.
         reproj_error_px: RMS reprojection error of the keypoints used (NaN
             when no pose was computed; set for a pose rejected by the bound).
         reproj_errors_px: ``(K,)`` per keypoint (NaN for keypoints not used or
@@ -141,9 +146,14 @@ class PoseResult:
     iterations: int = 0
 
     @property
+    def has_pose(self) -> bool:
+        """A finite pose in front of the camera exists (accepted or not)."""
+        return self.R is not None and self.t is not None
+
+    @property
     def T_m2c(self) -> np.ndarray | None:
-        """``(4, 4)`` model-to-camera pose, ``None`` when not ok."""
-        if not self.ok:
+        """``(4, 4)`` model-to-camera pose, ``None`` without a pose."""
+        if not self.has_pose:
             return None
         T = np.eye(4)
         T[:3, :3] = self.R
@@ -152,9 +162,9 @@ class PoseResult:
 
 
 def _fail(reason: str, k: int, method: str, n: int = 0, errs: np.ndarray | None = None, rms: float = math.nan,
-          iterations: int = 0) -> PoseResult:
+          iterations: int = 0, R: np.ndarray | None = None, t: np.ndarray | None = None) -> PoseResult:
     return PoseResult(
-        ok=False, R=None, t=None, reason=reason, reproj_error_px=rms,
+        ok=False, R=R, t=t, reason=reason, reproj_error_px=rms,
         reproj_errors_px=np.full(k, np.nan) if errs is None else errs, n_keypoints=n, method=method,
         iterations=iterations,
     )
@@ -385,7 +395,8 @@ def solve_pnp(
     rms = float(np.sqrt(np.mean(errs[use] ** 2)))
     if not rms <= config.max_reproj_error_px:
         return _fail(
-            f"reprojection error {rms:.3g} px exceeds {config.max_reproj_error_px:g} px", k, method, n, errs, rms, iters
+            f"reprojection error {rms:.3g} px exceeds {config.max_reproj_error_px:g} px", k, method, n, errs, rms, iters,
+            R=R, t=t,
         )
     return PoseResult(True, R, t, "", rms, errs, n, method, iters)
 

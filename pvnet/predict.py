@@ -39,12 +39,14 @@ class Prediction:
 
     Attributes:
         name, obj_id: the object.
-        ok: a pose passed the checks; else ``reason`` says why not.
-        R, t: ``(3, 3)``, ``(3,)`` (None without a pose).
+        ok: the pose passed every check; else ``reason`` says why not.
+        R, t: ``(3, 3)``, ``(3,)``: a finite pose in front of the camera, also
+            when the reprojection bound did not accept it (None without a pose).
         keypoints: ``(K, 2)`` voted keypoints, NaN where a keypoint has no estimate.
         covariances: ``(K, 2, 2)`` px^2.
         mask: ``(h, w)`` bool predicted object mask at the network's resolution.
         timings_ms: ``prepare``, ``network``, ``voting``, ``pnp``.
+        n_pixels_used: ``(K,)`` pixels that voted for each keypoint (after the pixel filter).
     """
 
     name: str
@@ -57,10 +59,15 @@ class Prediction:
     covariances: np.ndarray
     mask: np.ndarray
     timings_ms: dict[str, float] = field(default_factory=dict)
+    n_pixels_used: np.ndarray | None = None
+
+    @property
+    def has_pose(self) -> bool:
+        return self.R is not None and self.t is not None
 
     @property
     def T_m2c(self) -> np.ndarray | None:
-        if not self.ok:
+        if not self.has_pose:
             return None
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = self.R, self.t
@@ -73,9 +80,11 @@ class Prediction:
             return None if a is None else np.where(np.isfinite(a), a, np.nan).tolist()
 
         return {
-            "object": self.name, "obj_id": self.obj_id, "pose_found": self.ok, "reason": self.reason,
+            "object": self.name, "obj_id": self.obj_id, "pose_found": self.has_pose, "pose_accepted": self.ok,
+            "reason": self.reason,
             "R": clean(self.R), "t_m": clean(self.t), "keypoints_2d": clean(self.keypoints),
             "keypoint_covariances_px2": clean(self.covariances), "timings_ms": self.timings_ms,
+            "voting_pixels": None if self.n_pixels_used is None else [int(n) for n in self.n_pixels_used],
         }
 
 
@@ -108,16 +117,22 @@ class Predictor:
             training set's ``models/`` when it still exists, else the bundled models.
         voting, pnp: settings; ``method``: ``"uncertainty"`` or ``"plain"`` PnP.
         seed: voting's seed (each call reseeds, so results do not depend on call order).
+        pixel_filter: vote with this registered pixel filter (``plain``,
+            ``pvnet-vc``, ``cos-pvnet``) instead of the variant's own; a filter
+            that needs a ``conf`` output the network lacks is refused.
     """
 
     def __init__(self, checkpoint: str | Path, device: str | None = None, models: ModelSet | None = None,
                  voting: VotingConfig = VotingConfig(), pnp: PnPConfig = PnPConfig(),
-                 method: str = "uncertainty", seed: int = 0):
+                 method: str = "uncertainty", seed: int = 0, pixel_filter: str | None = None):
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.model, self.meta = load_model(checkpoint, device=self.device)
         self.checkpoint = Path(checkpoint)
         self.voting, self.pnp, self.method, self.seed = voting, pnp, method, seed
-        self.filter = get_pixel_filter(self.meta.variant)
+        self.filter = get_pixel_filter(pixel_filter or self.meta.variant)
+        if self.filter.needs_conf and getattr(self.model, "conf_range", None) is None:
+            raise PvbenchError(f"{checkpoint}: pixel filter '{self.filter.name}' needs the 'conf' output, "
+                               f"which a '{self.meta.variant}' network does not have")
         self.models = models or _training_models(self.meta)
         k = self.meta.num_keypoints
         self.keypoints_3d = {}
@@ -130,6 +145,11 @@ class Predictor:
     @property
     def variant(self) -> str:
         return self.meta.variant
+
+    @property
+    def method(self) -> str:
+        """The label of this predictor in results and tables (:func:`method_label`)."""
+        return method_label(self.meta.variant, str(self.meta.train_config.get("strategy", "full")), self.filter.name)
 
     @torch.inference_mode()
     def predict(self, rgb: np.ndarray, camera: Camera) -> list[Prediction]:
@@ -166,8 +186,22 @@ class Predictor:
                 ref.name, ref.id, bool(pose.ok), pose.reason if not pose.ok else "", pose.R, pose.t, kps, cov,
                 mask.cpu().numpy(),
                 {"prepare": 1000 * (t1 - t0), "network": 1000 * (t2 - t1), "voting": 1000 * (tb - ta), "pnp": 1000 * (tc - tb)},
+                votes.n_pixels_used.cpu().numpy(),
             ))
         return out
+
+
+def method_label(variant: str, strategy: str, pixel_filter: str) -> str:
+    """``variant``, plus ``+strategy`` when trained otherwise than the variant's own
+    way (``pvnet+vc-head``: the control that gets pvnet-vc's extra last-layer
+    training), plus ``/filter`` when voting with another filter than the
+    variant's own (``pvnet-vc/plain``)."""
+    from .registry import get_variant
+
+    entry = get_variant(variant)
+    label = variant if strategy == entry.strategy else f"{variant}+{strategy}"
+    own = get_pixel_filter(variant).name
+    return label if pixel_filter == own else f"{label}/{pixel_filter}"
 
 
 def _training_models(meta: CheckpointMeta) -> ModelSet:

@@ -73,6 +73,7 @@ def write_description(out: Path, meta: CheckpointMeta, profile: Profile, log_pat
         "crop": list(profile.crop),
         "data": meta.data,
         "strategy": meta.extra.get("strategy"),
+        "deviations": list(meta.extra.get("deviations") or []),
         "initial_losses": mean_terms(records[:5]),
         "final_losses": mean_terms(records[-5:]),
         "steps": meta.step,

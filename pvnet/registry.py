@@ -75,6 +75,9 @@ class VariantEntry:
         profiles: profile name -> the :class:`~pvbench.pvnet.profiles.Profile`
             fields this variant sets (read-only).
         description: first line of the factory's docstring.
+        strategy: how its paper trains it (:mod:`pvbench.pvnet.strategies`):
+            ``"full"``, or ``"vc-head"`` for pvnet-vc. A model trained another
+            way is labelled ``variant+strategy`` in results (a control).
     """
 
     name: str
@@ -84,6 +87,7 @@ class VariantEntry:
     oracle_conf: OracleConf | None = None
     profiles: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     description: str = ""
+    strategy: str = "full"
 
     def profile_options(self, profile: str) -> dict[str, Any]:
         """The settings this variant sets in profile ``profile`` (empty when none)."""
@@ -101,6 +105,7 @@ def register_variant(
     pixel_filter: str = "plain",
     oracle_conf: OracleConf | None = None,
     profiles: Mapping[str, Mapping[str, Any]] | None = None,
+    strategy: str = "full",
 ) -> Callable[[Callable[..., nn.Module]], Callable[..., nn.Module]]:
     """Decorator registering a model factory as the variant ``name`` (module docstring).
 
@@ -112,7 +117,8 @@ def register_variant(
 
     def make(factory: Callable[..., nn.Module]) -> VariantEntry:
         doc = (factory.__doc__ or "").strip().splitlines()
-        return VariantEntry(name, factory, extra_loss, pixel_filter, oracle_conf, options, doc[0] if doc else "")
+        return VariantEntry(name, factory, extra_loss, pixel_filter, oracle_conf, options, doc[0] if doc else "",
+                            strategy)
 
     VARIANTS.names()  # loads the built-ins first, so that they keep the first places
     return VARIANTS.decorator(name, make)

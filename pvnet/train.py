@@ -32,8 +32,9 @@ import dataclasses
 import hashlib
 import inspect
 import json
+import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -156,6 +157,8 @@ class TrainResult:
             last (up to) 5 steps of the whole log.
         wall_s: this run's wall time (seconds); images_per_s: its mean throughput.
         device: where it trained.
+        deviations: where the run departs from its profile's source (e.g. the
+            ``paper`` profile without ImageNet weights); empty when none.
     """
 
     out_dir: Path
@@ -169,6 +172,7 @@ class TrainResult:
     wall_s: float
     images_per_s: float
     device: str
+    deviations: tuple[str, ...] = ()
 
 
 # --- helpers -----------------------------------------------------------------------------------
@@ -411,11 +415,32 @@ def _meta(opts: TrainOptions, setup: _Setup, init_meta: CheckpointMeta | None, s
         elapsed_s=elapsed,
         extra={"device": str(setup.device), "pvbench_version": __version__, "torch_version": torch.__version__,
                "profile": setup.profile.name, "strategy": opts.strategy,
-               "init_from_variant": init_meta.variant if init_meta else None},
+               "init_from_variant": init_meta.variant if init_meta else None,
+               "deviations": run_deviations(opts, setup.profile)},
     )
 
 
 # --- the run ---------------------------------------------------------------------------------------
+
+
+def run_deviations(opts: TrainOptions, profile: Profile) -> list[str]:
+    """Where this run departs from the papers its profile follows (said in the log, model.json and tables)."""
+    out = []
+    if profile.name == "paper" and opts.backbone_weights is None and opts.init_from is None:
+        out.append("paper profile without ImageNet weights: the encoder starts from scratch, where both papers "
+                   "start from an ImageNet-pretrained ResNet-18 (--backbone-weights FILE)")
+    return out
+
+
+def _note_deviations(log: Path, deviations: Sequence[str]) -> None:
+    """Say each deviation on stderr and as a ``note`` record of the step log (readers skip it)."""
+    if not deviations:
+        return
+    with open(log, "a") as f:
+        for text in deviations:
+            f.write(json.dumps({"note": text}) + "\n")
+    for text in deviations:
+        print(f"pvbench train: note: {text}", file=sys.stderr)
 
 
 def train(opts: TrainOptions) -> TrainResult:
@@ -434,6 +459,8 @@ def train(opts: TrainOptions) -> TrainResult:
         params = [p for p in model.parameters() if p.requires_grad]
         optimizer = torch.optim.Adam(params, lr=setup.profile.lr, weight_decay=setup.profile.weight_decay)
         start_step, elapsed_before = _restore(model, optimizer, resume_state, setup)
+        deviations = run_deviations(opts, setup.profile)
+        _note_deviations(setup.log, deviations)
         loop = TrainingLoop(_loop_settings(opts, setup), model, optimizer, setup.dataset)
         t_start = time.perf_counter()
 
@@ -449,7 +476,7 @@ def train(opts: TrainOptions) -> TrainResult:
         out_dir=setup.out, checkpoint=setup.checkpoint, log=setup.log, start_step=start_step,
         steps=max(start_step, loop.step), total_steps=setup.total_steps, initial_losses=mean_terms(records[:5]),
         final_losses=mean_terms(records[-5:]), wall_s=wall, images_per_s=images / wall if wall > 0 else 0.0,
-        device=str(setup.device),
+        device=str(setup.device), deviations=tuple(deviations),
     )
 
 

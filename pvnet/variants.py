@@ -75,7 +75,8 @@ def pvnet(**cfg: Any) -> VotingNet:
     return VotingNet(NetConfig.from_kwargs(cfg))
 
 
-@register_variant("pvnet-vc", extra_loss=vc_confidence_term, pixel_filter="pvnet-vc", oracle_conf=vc_oracle_conf)
+@register_variant("pvnet-vc", extra_loss=vc_confidence_term, pixel_filter="pvnet-vc", oracle_conf=vc_oracle_conf,
+                  strategy="vc-head")
 def pvnet_vc(**cfg: Any) -> VotingNet:
     """PVNet with a per-keypoint vector-confidence head (sigmoid, in (0, 1))."""
     return VotingNet(NetConfig.from_kwargs(cfg), conf_activation="sigmoid")

@@ -18,7 +18,10 @@ echo "== pvbench render: duck and cat in every image, each 40% occluded (60 trai
 for variant in pvnet pvnet-vc cos-pvnet; do
   for obj in duck cat; do
     echo "== pvbench train --variant $variant --objects $obj --profile tiny"
-    "$PV" train --variant "$variant" --objects "$obj" --profile tiny --data "$DATA" --no-progress --overwrite
+    # pvnet-vc as its paper trains it: the last layer of the trained pvnet
+    head=()
+    [ "$variant" = pvnet-vc ] && head=(--strategy vc-head --init-from "$PVBENCH_WORKSPACE/models/pvnet-$obj-tiny")
+    "$PV" train --variant "$variant" --objects "$obj" --profile tiny --data "$DATA" --no-progress --overwrite "${head[@]}"
   done
 done
 echo "== pvbench evaluate: protocols lm (unoccluded) and lmo (occluded), 10 test images per object, plus the oracle"

@@ -41,8 +41,9 @@ def workspace(tmp_path_factory):
     ws = tmp_path_factory.mktemp("e2e")
     data = ws / "datasets" / "duck-train"
     pv(ws, "render", "--objects", "duck", "--occlusion", "0:0.4", "--split", "train", "--count", "48", "--out", str(data), "--no-check")
-    for v in VARIANTS:
-        pv(ws, "train", "--variant", v, "--objects", "duck", "--profile", "tiny", "--data", str(data), "--no-progress")
+    for v in VARIANTS:  # pvnet-vc as its paper trains it: the last layer of the trained pvnet
+        head = ["--strategy", "vc-head", "--init-from", str(ws / "models" / "pvnet-duck-tiny")] if v == "pvnet-vc" else []
+        pv(ws, "train", "--variant", v, "--objects", "duck", "--profile", "tiny", "--data", str(data), "--no-progress", *head)
     pv(ws, "evaluate", "--protocols", "lm,lmo", "--count", "8", "--overlays", "2")
     pv(ws, "tables", "--quiet")
     return ws
@@ -76,11 +77,35 @@ def test_oracle_is_perfect_on_unoccluded_data(workspace):
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_trained_variants_score_above_the_floor(workspace, variant):
     df = read_results(workspace / "results" / "results.csv")
-    rows = df[(df["variant"] == variant) & (df["protocol"] == "lm")]
+    rows = df[(df["method"] == variant) & (df["protocol"] == "lm")]
     assert len(rows) == 8
     iou_floor, kp_floor = FLOORS[variant]
     assert rows["mask_iou"].mean() > iou_floor, rows["mask_iou"].describe()
     assert rows["kp_err_px"].mean() < kp_floor, rows["kp_err_px"].describe()
+
+
+def test_filter_ablation_rows_and_the_plain_filter_votes_with_every_pixel(workspace):
+    df = read_results(workspace / "results" / "results.csv")
+    lm = df[df["protocol"] == "lm"]
+    assert set(lm["method"]) == {"oracle", "pvnet", "pvnet-vc", "pvnet-vc/plain", "cos-pvnet", "cos-pvnet/plain"}
+    assert set(lm.loc[lm["method"] == "pvnet-vc/plain", "filter"]) == {"plain"}
+    assert set(lm.loc[lm["method"] == "pvnet-vc", "filter"]) == {"pvnet-vc"}
+    # the same network: the same masks, whichever filter votes
+    a = lm[lm["method"] == "pvnet-vc"].sort_values("im_id")["mask_iou"].to_numpy()
+    b = lm[lm["method"] == "pvnet-vc/plain"].sort_values("im_id")["mask_iou"].to_numpy()
+    assert (a == b).all()
+
+    from pvbench.dataset.reader import BopDataset
+    from pvbench.pvnet.predict import Predictor
+
+    ds = BopDataset(workspace / "protocols" / "lm" / "duck", "test")
+    sample = ds.load(0, depth=False)
+    ckpt = workspace / "models" / "pvnet-vc-duck-tiny"
+    plain = Predictor(ckpt, device="cpu", pixel_filter="plain").predict(sample.rgb, ds.labels[0].camera)[0]
+    own = Predictor(ckpt, device="cpu").predict(sample.rgb, ds.labels[0].camera)[0]
+    assert plain.mask.sum() > 0
+    assert (plain.n_pixels_used == plain.mask.sum()).all(), (plain.n_pixels_used, plain.mask.sum())
+    assert (own.n_pixels_used <= plain.n_pixels_used).all()
 
 
 def test_tables_are_byte_identical_on_a_fixed_results_file(workspace, tmp_path):
@@ -110,6 +135,7 @@ def test_evaluate_and_tables_bad_input(workspace, tmp_path):
     assert "--bop-reference 'ycbv': expected LINEMOD, LM-O, none or auto" in fail("evaluate", "--bop-reference", "ycbv")
     assert "no trained model in" in fail("evaluate", ws=tmp_path / "empty") and "pvbench train" in fail("evaluate", ws=tmp_path / "empty")
     assert "unknown variant" in fail("evaluate", "--variants", "yolo")
+    assert "unknown pixel filter nope; known: plain" in fail("evaluate", "--filter", "nope")
     # a real BOP folder (here a small cat-only one) that lacks the trained object
     from pvbench.dataset.models import open_models
     from pvbench.dataset.synthetic import make_dataset

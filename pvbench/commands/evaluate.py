@@ -8,7 +8,9 @@ the same images every time). Rows go to ``$PVBENCH_WORKSPACE/results/results.csv
 kept), and each method's poses to ``results/bop19/METHOD_DATASET-SPLIT.csv``
 (BOP19 format). ``--variants``, ``--objects``, ``--protocols`` narrow the run;
 ``--bop-dir DIR`` evaluates a real LINEMOD / LM-O dataset in BOP format
-instead (with the protocols ``--protocols`` names, if any).
+instead (with the protocols ``--protocols`` names, if any). Each model is
+also scored with the plain pixel filter where its variant filters pixels
+(``--also-filters``), and ``--filter`` replaces the variant's filter.
 See :func:`pvbench.benchmark.run.evaluate_protocols`.
 """
 
@@ -43,6 +45,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", default="auto", help="rendering backend for missing test sets")
     parser.add_argument("--rerender", action="store_true",
                         help="render again protocol test sets that were rendered with other settings")
+    parser.add_argument("--filter", dest="pixel_filter", metavar="FILTER",
+                        help="vote every model with this pixel filter (plain, pvnet-vc, cos-pvnet) instead of "
+                             "its variant's own; rows labelled variant/FILTER")
+    parser.add_argument("--also-filters", default="plain", metavar="FILTERS",
+                        help="ablation rows: also score each model with these filters where they differ from "
+                             "its own (default: plain, e.g. pvnet-vc/plain; 'none' for no ablation rows)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -53,7 +61,8 @@ def run(args: argparse.Namespace) -> int:
         count=args.count, bop_dir=args.bop_dir, bop_split=args.bop_split,
         bop_reference=parse_reference(args.bop_reference), out=args.out, device=args.device,
         oracle=not args.no_oracle, overlays=args.overlays, workers=args.workers, backend=args.backend,
-        rerender=args.rerender,
+        rerender=args.rerender, pixel_filter=args.pixel_filter,
+        also_filters=() if args.also_filters.strip().lower() == "none" else _names(args.also_filters) or (),
     )
     print(summary.report())
     return 0

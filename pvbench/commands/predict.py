@@ -24,6 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", help="cpu or cuda (default: cuda when available)")
     parser.add_argument("--pnp", default="uncertainty", choices=["uncertainty", "plain"], help="PnP method")
     parser.add_argument("--seed", type=int, default=0, help="voting seed")
+    parser.add_argument("--filter", dest="pixel_filter", metavar="FILTER",
+                        help="vote with this pixel filter (plain, pvnet-vc, cos-pvnet) instead of the variant's own")
 
 
 def _dataset_context(image: Path):
@@ -57,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
     from pvbench.geometry.camera import LINEMOD_CAMERA, parse_intrinsics
     from pvbench.pvnet.predict import Predictor
 
-    predictor = Predictor(args.checkpoint, device=args.device, method=args.pnp, seed=args.seed)
+    predictor = Predictor(args.checkpoint, device=args.device, method=args.pnp, seed=args.seed,
+                          pixel_filter=args.pixel_filter)
     results = []
     for image in args.images:
         rgb = read_rgb(image)
@@ -72,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             raise PvbenchError(f"{image}: a {w}x{h} image outside a dataset needs --camera fx,fy,cx,cy")
         preds = predictor.predict(rgb, camera)
-        entry = {"image": str(image), "camera_K": camera.K.tolist(), "variant": predictor.variant, "objects": [p.as_dict() for p in preds]}
+        entry = {"image": str(image), "camera_K": camera.K.tolist(), "variant": predictor.variant, "pixel_filter": predictor.filter.name, "objects": [p.as_dict() for p in preds]}
         results.append(entry)
         if args.overlay:
             img = rgb.copy()
@@ -82,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
                     for t in ctx[1].targets:
                         if t.obj_id == p.obj_id:
                             draw_box(img, camera.K, t.T_m2c, corners, GREEN)
-                if p.ok:
+                if p.has_pose:
                     draw_box(img, camera.K, p.T_m2c, corners, BLUE)
                 draw_points(img, p.keypoints, BLUE, radius=2)
             ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))

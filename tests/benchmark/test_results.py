@@ -1,4 +1,4 @@
-"""results.csv: format 2 (reference, pose, time), format 1 still read, user-facing errors."""
+"""results.csv: format 3 (every pose scored, filter, method, seed), formats 1 and 2 still read, user-facing errors."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from test_tables import fake_results
 
 from pvbench.benchmark.results import (
     FORMAT_2_COLUMNS,
+    FORMAT_3_COLUMNS,
     RESULTS_FORMAT,
     parse_vector,
     protocol_references,
@@ -29,12 +30,13 @@ def test_write_results_without_a_column_is_a_user_facing_error(tmp_path: Path) -
 def test_a_format_1_file_reads_with_the_registered_reference_and_tables_the_same(tmp_path: Path) -> None:
     new = fake_results()
     write_results(tmp_path / "new" / "results.csv", new)
-    old = new.drop(columns=list(FORMAT_2_COLUMNS)).assign(results_format=1)
+    old = new.drop(columns=list(FORMAT_2_COLUMNS + FORMAT_3_COLUMNS)).assign(results_format=1)
     (tmp_path / "old").mkdir()
     old.to_csv(tmp_path / "old" / "results.csv", index=False)
     df = read_results(tmp_path / "old" / "results.csv")
     assert dict(zip(df["protocol"], df["reference"])) == {"lm": "LINEMOD", "lmo": "LM-O"}
     assert (df["R_est"] == "").all() and df["time_s"].isna().all()
+    assert (df["pose_accepted"] == df["pose_found"]).all() and (df["method"] == "").all()
     a = write_tables(tmp_path / "old" / "results.csv")
     b = write_tables(tmp_path / "new" / "results.csv")
     assert [p.relative_to(a.out) for p in a.files] == [p.relative_to(b.out) for p in b.files]
@@ -68,12 +70,17 @@ def test_protocol_order_is_the_registry_then_by_name() -> None:
     assert list(protocol_references(df)) == ["lm", "lmo", "aa", "zz"]
 
 
-def test_format_2_without_its_columns_and_unknown_formats_are_refused(tmp_path: Path) -> None:
+def test_a_format_without_its_columns_and_unknown_formats_are_refused(tmp_path: Path) -> None:
     p = tmp_path / "r.csv"
+    assert RESULTS_FORMAT == 3
     fake_results().drop(columns=["time_s"]).to_csv(p, index=False)
-    assert RESULTS_FORMAT == 2
-    with pytest.raises(PvbenchError, match="results format 2 without the columns time_s"):
+    with pytest.raises(PvbenchError, match="results format 3 without the columns time_s"):
         read_results(p)
+    fake_results().drop(columns=["pose_accepted"]).to_csv(p, index=False)
+    with pytest.raises(PvbenchError, match="results format 3 without the columns pose_accepted"):
+        read_results(p)
+    fake_results().drop(columns=list(FORMAT_3_COLUMNS)).assign(results_format=2).to_csv(p, index=False)
+    assert (read_results(p)["pose_accepted"]).all()
     fake_results().assign(results_format="x").to_csv(p, index=False)
     with pytest.raises(PvbenchError, match=r"results format \['x'\]"):
         read_results(p)

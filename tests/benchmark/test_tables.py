@@ -33,6 +33,9 @@ def fake_results(seed: int = 0) -> pd.DataFrame:
                         "cm5deg_pass": ok, "net_ms": 50.0, "vote_ms": 2.0, "pnp_ms": 0.5, "other_ms": 1.0, "device": "cpu",
                         "reference": {"lm": "LINEMOD", "lmo": "LM-O"}[protocol],
                         "R_est": "1 0 0 0 1 0 0 0 1", "t_est_m": "0.01 -0.02 0.7", "time_s": 0.0535,
+                        "pose_accepted": True, "filter": {"oracle": "", "pvnet": "plain"}.get(variant, variant),
+                        "method": variant,
+                        "train_seed": None if variant == "oracle" else 0, "model_notes": "",
                     })
     return pd.DataFrame(rows)
 
@@ -112,3 +115,15 @@ def test_diagnostics_table_medians_and_paired_test():
     assert rec["cos-pvnet"]["kp_median"] > 20.0  # the missing quarter counts as infinitely far
     assert rec["cos-pvnet"]["kp_change_vs_pvnet"] == 0.0 or np.isnan(rec["cos-pvnet"]["kp_change_vs_pvnet"])
     assert rows["oracle"][5] == "-" and rows["pvnet"][6] == "-"
+
+
+def test_a_model_departing_from_its_papers_gets_a_footnote(tmp_path):
+    df = fake_results()
+    note = "paper profile without ImageNet weights: the encoder starts from scratch"
+    df.loc[df["variant"] == "pvnet", "model_notes"] = note
+    write_results(tmp_path / "results.csv", df)
+    build(read_results(tmp_path / "results.csv"), tmp_path / "out", {"lm": "LINEMOD", "lmo": "LM-O"}, None)
+    for key in ("proj2d", "add", "cm5deg"):
+        md = (tmp_path / "out" / "tables" / f"lm-{key}.md").read_text()
+        assert f"_pvnet: {note}._" in md
+        assert "cos-pvnet: paper" not in md

@@ -170,6 +170,25 @@ def test_inconsistent_keypoints_fail_the_reprojection_bound():
     assert "reprojection error" in res.reason or "behind the camera" in res.reason
     if "reprojection" in res.reason:
         assert res.reproj_error_px > PnPConfig().max_reproj_error_px
+        assert res.has_pose  # not accepted, but a pose to score
+
+
+def test_a_good_pose_with_one_wrong_keypoint_is_scored_not_dropped():
+    """Uncertainty-driven PnP down-weights a keypoint voted 150 px off (with a wide
+    covariance); the unweighted RMS over all keypoints then exceeds the bound, so
+    the pose is not *accepted*, but it exists and passes ADD and 2D projection."""
+    from pvbench.benchmark.evaluate import score
+
+    uv = true_uv().copy()
+    uv[3] += [150.0, -40.0]
+    cov = np.repeat(np.eye(2)[None] * 0.5, len(X), axis=0)
+    cov[3] = np.eye(2) * 1e4
+    res = solve_pnp(X, uv, K, cov=cov)
+    assert not res.ok and "reprojection error" in res.reason
+    assert res.has_pose and res.T_m2c is not None
+    assert rot_err_deg(res.R, T_TRUE[:3, :3]) < 1.0 and trans_err(res.t, T_TRUE[:3, 3]) < 0.005
+    s = score(res.R, res.t, T_TRUE, K, X, 0.12, False)
+    assert s["pose_found"] and s["add_pass"] and s["proj_pass"]
 
 
 def test_pose_behind_the_camera_is_rejected(monkeypatch):

@@ -420,3 +420,13 @@ def test_e_rampup_scales_the_confidence_weight() -> None:
     assert w["l_e"] == 0.2  # not modified in place
     with pytest.raises(PvbenchError, match="e_rampup must be a fraction in"):
         tiny.with_overrides(e_rampup=1.5)
+
+
+def test_the_paper_profile_without_imagenet_weights_says_so(tmp_path):
+    from pvbench.pvnet.train import TrainOptions, get_profile, run_deviations
+
+    base = dict(variant="pvnet", objects=("duck",), data=tmp_path)
+    notes = run_deviations(TrainOptions(**base), get_profile("paper"))
+    assert len(notes) == 1 and "ImageNet" in notes[0] and "--backbone-weights" in notes[0]
+    assert run_deviations(TrainOptions(**base, backbone_weights=tmp_path / "r18.pth"), get_profile("paper")) == []
+    assert run_deviations(TrainOptions(**base), get_profile("cpu")) == []
