@@ -65,7 +65,8 @@ def method_name(variant: str, model: str | None = None) -> str:
     """``METHOD`` of a variant (or of one model folder of it): no underscore, no space."""
     if variant == "oracle":
         return ORACLE_METHOD
-    return "pvbench-" + re.sub(r"[^A-Za-z0-9+.-]", "-", model if model is not None else variant)
+    name = (model if model is not None else variant).replace("/", ".")
+    return "pvbench-" + re.sub(r"[^A-Za-z0-9+.-]", "-", name)
 
 
 def is_pvbench_protocol(protocol: str) -> bool:
@@ -91,12 +92,21 @@ def bop_scene_id(protocol: str, obj_id: int, scene_id: int) -> int:
 
 
 def _methods(sub: pd.DataFrame) -> pd.Series:
-    """``METHOD`` of each row of one protocol: per variant, or per model where a variant has several per object."""
-    several = sub.groupby(["variant", "object"])["model"].nunique().groupby(level="variant").max() > 1
-    return pd.Series(
-        [method_name(v, m if several.get(v, False) else None) for v, m in zip(sub["variant"], sub["model"])],
-        index=sub.index,
-    )
+    """``METHOD`` of each row of one protocol: per method label (the variant, ``variant/filter``,
+    ``variant+strategy``; the variant for older rows), with the model folder where one label has
+    several models per object."""
+    given = sub["method"].astype(str) if "method" in sub.columns else pd.Series("", index=sub.index)
+    label = given.where((given != "") & (sub["variant"] != "oracle"), sub["variant"])
+    several = sub.assign(_l=label).groupby(["_l", "object"])["model"].nunique().groupby(level="_l").max() > 1
+    names = []
+    for lab, v, m in zip(label, sub["variant"], sub["model"]):
+        if v == "oracle":
+            names.append(ORACLE_METHOD)
+        elif several.get(lab, False):
+            names.append(method_name(v, m if lab == v else f"{m}.{lab.removeprefix(v)}"))
+        else:
+            names.append(method_name(v, lab))
+    return pd.Series(names, index=sub.index)
 
 
 def _image_times(rows: pd.DataFrame, oracle: bool) -> pd.Series:

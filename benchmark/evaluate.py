@@ -128,7 +128,7 @@ def _labels(predictor) -> dict:
     """``filter``, ``method``, ``train_seed`` and ``model_notes`` of a row (``predictor`` None: the oracle)."""
     if predictor is None:
         return {"filter": "plain", "method": "oracle", "train_seed": None, "model_notes": ""}
-    return {"filter": predictor.filter.name, "method": predictor.method,
+    return {"filter": predictor.filter.name, "method": predictor.label,
             "train_seed": predictor.meta.train_config.get("seed"),
             "model_notes": "; ".join(predictor.meta.extra.get("deviations") or [])}
 
@@ -213,7 +213,7 @@ def evaluate(
                     **_labels(predictor),
                 })
                 key = (variant, model_name)
-                ablation = predictor is not None and "/" in predictor.method  # another filter: same network
+                ablation = predictor is not None and "/" in predictor.label  # another filter: same network
                 if results_dir is not None and not ablation and saved.get(key, 0) < overlays:
                     name = f"{info.name}_{lab.scene_id:06d}_{lab.im_id:06d}_{gt_id}.png"
                     folder = overlays_dir(results_dir, protocol, variant, model_name)

@@ -147,8 +147,8 @@ class Predictor:
         return self.meta.variant
 
     @property
-    def method(self) -> str:
-        """The label of this predictor in results and tables (:func:`method_label`)."""
+    def label(self) -> str:
+        """The method label of this predictor in results and tables (:func:`method_label`)."""
         return method_label(self.meta.variant, str(self.meta.train_config.get("strategy", "full")), self.filter.name)
 
     @torch.inference_mode()

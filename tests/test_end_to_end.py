@@ -195,8 +195,8 @@ def test_bop19_files_follow_the_format_and_match_the_results(workspace):
         method, rest = name.removesuffix(".csv").split("_")
         dataset, split = rest.split("-")
         assert split == "test" and dataset in ("pvbenchlm", "pvbenchlmo"), name
-        variant = "oracle" if method == ORACLE_METHOD else method.removeprefix("pvbench-")
-        rows = df[(df["variant"] == variant) & (df["protocol"] == dataset.removeprefix("pvbench")) & df["pose_found"]]
+        label = "oracle" if method == ORACLE_METHOD else method.removeprefix("pvbench-").replace(".", "/")
+        rows = df[(df["method"] == label) & (df["protocol"] == dataset.removeprefix("pvbench")) & df["pose_found"]]
         got = parse_bop19(folder / name)
         assert len(got) == len(rows), name
         merged = got.merge(rows.assign(scene_id=1000 * rows["obj_id"] + rows["scene_id"]), on=["scene_id", "im_id", "obj_id"],
