@@ -2,12 +2,12 @@
 
 Runs the CLI as a user would, in a fresh workspace. Floors, measured on a
 2-core machine after the `tiny` profile (8 unoccluded test images of duck,
-in-plane rotations within +-45 degrees): pvnet reached
-mean mask IoU 0.60 and keypoint error 41 px, pvnet-vc 0.36 and 40 px,
-cos-pvnet 0.21 and 81 px. The floors sit at about half the IoU and 1.5-1.7x
-the error. cos-pvnet's depends on the profile's ramp of the pixel-weight loss
-(``e_rampup``): with its full weight from the first step it predicted no
-object pixel at all after 200 steps.
+in-plane rotations within +-45 degrees; pvnet-vc as its paper trains it, the
+last layer of the trained pvnet): pvnet reached mean mask IoU 0.71 and
+keypoint error 23 px, pvnet-vc 0.71 and 27 px, cos-pvnet 0.69 and 31 px.
+The floors sit at about half the IoU and twice the error. cos-pvnet's depends
+on the profile's ramp of the pixel-weight loss (``e_rampup``): with its full
+weight from the first step it predicted no object pixel at all after 200 steps.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from pvbench.benchmark.results import read_results
 
 VARIANTS = ("pvnet", "pvnet-vc", "cos-pvnet")
 #: variant -> (mean mask IoU above, mean keypoint error in px below), on `lm`
-FLOORS = {"pvnet": (0.3, 70.0), "pvnet-vc": (0.18, 70.0), "cos-pvnet": (0.1, 130.0)}
+FLOORS = {"pvnet": (0.35, 45.0), "pvnet-vc": (0.35, 50.0), "cos-pvnet": (0.3, 60.0)}
 
 
 def pv(ws: Path, *args: str, timeout: int = 900) -> str:
