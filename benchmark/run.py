@@ -45,14 +45,15 @@ class EvaluationSummary:
     notes: list[str] = field(default_factory=list)
 
     def report(self) -> str:
-        """Per protocol and model: targets, ADD(-S) %, 2D %, images/s and the share outside the network."""
+        """Per protocol, model and method label: targets, ADD(-S) %, 2D %, images/s and the share outside the network."""
         lines = [*(f"note: {n}" for n in self.notes), "",
-                 f"{'protocol':16s} {'method':22s} {'targets':>7s} {'ADD(-S)%':>8s} {'2D%':>6s} {'img/s':>6s} {'outside net':>11s}"]
-        for (protocol, model), g in self.rows.groupby(["protocol", "model"], sort=True):
+                 f"{'protocol':16s} {'model':28s} {'method':16s} {'targets':>7s} {'ADD(-S)%':>8s} {'2D%':>6s} "
+                 f"{'img/s':>6s} {'outside net':>11s}"]
+        for (protocol, model, method), g in self.rows.groupby(["protocol", "model", "method"], sort=True):
             per_image = g.drop_duplicates(["object", "scene_id", "im_id"])
             total = per_image[["net_ms", "vote_ms", "pnp_ms", "other_ms"]].sum(axis=1).mean()
             outside = 1 - per_image["net_ms"].mean() / total if total > 0 else float("nan")
-            lines.append(f"{protocol:16s} {model:22s} {len(g):7d} {100 * g['add_pass'].mean():8.1f} "
+            lines.append(f"{protocol:16s} {model:28s} {method:16s} {len(g):7d} {100 * g['add_pass'].mean():8.1f} "
                          f"{100 * g['proj_pass'].mean():6.1f} {1000 / total:6.1f} {100 * outside:10.0f}%")
         lines += [f"skipped: {s}" for s in self.skipped]
         bop = f"; BOP19 CSVs in {self.bop19_files[0].parent}" if self.bop19_files else ""

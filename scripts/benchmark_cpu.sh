@@ -1,38 +1,65 @@
 #!/usr/bin/env bash
-# The real benchmark run behind docs/results.md: the `cpu` training profile,
-# every variant, every protocol, on this machine's CPU. Objects one after the
-# other (OBJECTS=duck,cat); tables are rewritten after each object.
+# The benchmark run behind docs/results.md, on this machine's CPU, resumable:
+# for each object and training seed, the `cpu` profile's models
+#   pvnet                    the baseline
+#   pvnet-vc                 the first paper's training: the last layer of that pvnet, VC_STEPS steps
+#   pvnet+vc-head            the control: the same last-layer steps for pvnet itself
+#   cos-pvnet                the second paper's network
+# then `pvbench evaluate` on every protocol (each filtering variant also voted
+# with the plain filter: pvnet-vc/plain, cos-pvnet/plain) and `pvbench tables`.
 #
-#   bash scripts/benchmark_cpu.sh            # duck and cat
-#   OBJECTS=duck bash scripts/benchmark_cpu.sh
+#   bash scripts/benchmark_cpu.sh                       # everything (several hours on 2 cores)
+#   PARTS=duck:0 bash scripts/benchmark_cpu.sh          # one part: duck, seed 0 (about an hour)
+#   PARTS=duck:1,duck:2,cat:0 bash scripts/benchmark_cpu.sh
+#   PROFILE=tiny TRAIN_COUNT=24 TEST_COUNT=4 VC_STEPS=20 PVBENCH_WORKSPACE=/tmp/b bash scripts/benchmark_cpu.sh
+#                                                       # a smoke run of the script (minutes)
 #
-# Re-running it redoes the run: data of the same settings is reused, data an
-# older pvbench rendered with other settings is rendered again, models are
-# retrained (--overwrite / --rerender replace only pvbench's own folders).
+# Parts are object:seed; the default is the seeds 0, 1, 2 of duck and seed 0 of cat.
+# A finished model is skipped and an interrupted one resumed (--resume), so
+# re-running a command continues it; a model folder trained with other
+# settings stops the run with the differences named (delete it to retrain).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
 PV="$VENV/bin/pvbench"
 export PVBENCH_WORKSPACE=${PVBENCH_WORKSPACE:-workspace/cpu-benchmark}
-OBJECTS=${OBJECTS:-duck,cat}
+PARTS=${PARTS:-duck:0,duck:1,duck:2,cat:0}
 TRAIN_COUNT=${TRAIN_COUNT:-1600}
 TEST_COUNT=${TEST_COUNT:-60}
 VC_STEPS=${VC_STEPS:-1500}
+PROFILE=${PROFILE:-cpu}   # tiny: a smoke run of the script itself
+MODELS="$PVBENCH_WORKSPACE/models"
 start=$(date +%s)
-for obj in ${OBJECTS//,/ }; do
+log() { echo "== $(date -u +%T) ($(( ($(date +%s) - start) / 60 )) min) $*"; }
+
+# train OUT ARGS...: a new model, or --resume of the one in OUT (a finished one: nothing to do)
+train() {
+  local out=$1; shift
+  local again=()
+  [ -f "$out/checkpoint.pt" ] && again=(--resume)
+  "$PV" train "$@" --profile "$PROFILE" --out "$out" --no-progress "${again[@]}"
+}
+
+for part in ${PARTS//,/ }; do
+  obj=${part%%:*}; seed=${part##*:}
+  sfx=""; [ "$seed" != 0 ] && sfx="-seed$seed"
   data="$PVBENCH_WORKSPACE/datasets/$obj-train"
-  echo "== $(date -u +%T) render $TRAIN_COUNT training images of $obj (occlusion 0:0.6, all occluder kinds)"
-  "$PV" render --objects "$obj" --occlusion 0:0.6 --split train --count "$TRAIN_COUNT" --out "$data" --workers 2 --no-check --overwrite
-  echo "== $(date -u +%T) train pvnet ($obj, cpu profile)"
-  "$PV" train --variant pvnet --objects "$obj" --profile cpu --data "$data" --no-progress --overwrite
-  echo "== $(date -u +%T) train pvnet-vc ($obj): the first paper's strategy, from the trained pvnet, last layer only"
-  "$PV" train --variant pvnet-vc --objects "$obj" --profile cpu --data "$data" --strategy vc-head \
-    --init-from "$PVBENCH_WORKSPACE/models/pvnet-$obj-cpu" --steps "$VC_STEPS" --no-progress --overwrite
-  echo "== $(date -u +%T) train cos-pvnet ($obj, cpu profile)"
-  "$PV" train --variant cos-pvnet --objects "$obj" --profile cpu --data "$data" --no-progress --overwrite
-  echo "== $(date -u +%T) evaluate $obj on every protocol ($TEST_COUNT images each)"
+  log "$obj seed $seed: training set ($TRAIN_COUNT images, occlusion 0:0.6, every occluder kind; kept when complete)"
+  "$PV" render --objects "$obj" --occlusion 0:0.6 --split train --count "$TRAIN_COUNT" --out "$data" --workers 2 --no-check
+  common=(--objects "$obj" --data "$data" --seed "$seed")
+  log "$obj seed $seed: pvnet"
+  train "$MODELS/pvnet-$obj-$PROFILE$sfx" --variant pvnet "${common[@]}"
+  log "$obj seed $seed: pvnet-vc (last layer of that pvnet, $VC_STEPS steps)"
+  train "$MODELS/pvnet-vc-$obj-$PROFILE$sfx" --variant pvnet-vc "${common[@]}" --strategy vc-head \
+    --init-from "$MODELS/pvnet-$obj-$PROFILE$sfx" --steps "$VC_STEPS"
+  log "$obj seed $seed: pvnet+vc-head (the control: the same last-layer steps for pvnet)"
+  train "$MODELS/pvnet+vc-head-$obj-$PROFILE$sfx" --variant pvnet "${common[@]}" --strategy vc-head \
+    --init-from "$MODELS/pvnet-$obj-$PROFILE$sfx" --steps "$VC_STEPS"
+  log "$obj seed $seed: cos-pvnet"
+  train "$MODELS/cos-pvnet-$obj-$PROFILE$sfx" --variant cos-pvnet "${common[@]}"
+  log "$obj: evaluate every model of it on every protocol ($TEST_COUNT images each)"
   "$PV" evaluate --objects "$obj" --count "$TEST_COUNT" --rerender
   "$PV" tables --quiet
-  echo "== $(date -u +%T) $obj done, $(( ($(date +%s) - start) / 60 )) min so far"
+  log "$part done"
 done
-echo "== total $(( ($(date +%s) - start) / 60 )) min"
+log "total"

@@ -163,7 +163,15 @@ def test_predict_writes_json_and_overlays(workspace, tmp_path):
     assert set(obj["timings_ms"]) == {"prepare", "network", "voting", "pnp"}
     assert len(obj["keypoints_2d"]) == 9 and len(obj["keypoint_covariances_px2"]) == 9
     assert obj["pose_found"] == (obj["R"] is not None) and (obj["pose_found"] or obj["reason"])
+    assert obj["pose_accepted"] in (True, False) and (obj["pose_accepted"] or obj["reason"])
+    assert data[0]["pixel_filter"] == "plain" and len(obj["voting_pixels"]) == 9
     assert (tmp_path / f"{image.stem}_overlay.png").stat().st_size > 1000
+    # a filter that needs the confidence output pvnet does not have: a clear error
+    env = dict(os.environ, PVBENCH_WORKSPACE=str(workspace))
+    proc = subprocess.run([sys.executable, "-m", "pvbench.cli", "predict", "--checkpoint",
+                           str(workspace / "models" / "pvnet-duck-tiny"), str(image), "--filter", "pvnet-vc"],
+                          capture_output=True, text=True, env=env)
+    assert proc.returncode == 2 and "pixel filter 'pvnet-vc' needs the 'conf' output" in proc.stderr, proc.stderr
 
 
 def test_evaluate_refuses_a_test_set_of_older_settings_until_rerender(workspace, tmp_path):
