@@ -4,7 +4,7 @@ The fields are synthetic: an ellipse mask, keypoints inside and outside it,
 unit vectors to them with independent angular noise per pixel and, in one
 case, a share of outlier pixels pointing anywhere. The reference is PVNet's
 scheme written plainly in numpy: hypotheses from pairs of pixels, the one
-with the most inliers (cosine > 0.99 over every pixel), then one
+with the most inliers among 512 pairs (cosine > 0.99 over every pixel), then one
 least-squares step over that hypothesis' inliers. pvbench's default voting
 must land at least as close to the true keypoints (median over keypoints and
 seeds), so a cheaper or more elaborate default can never drift from the

@@ -1,0 +1,116 @@
+"""The figures of ``pvbench tables``: accuracy against occlusion, accuracy-threshold curves, overlay grids.
+
+PNG files written atomically; the same inputs give byte-identical files
+(matplotlib's Agg backend without metadata).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pvbench.dataset.atomic import atomic_write_bytes
+from pvbench.workspace import overlays_dir
+
+__all__ = ["methods_in_order", "overlay_folders", "overlay_grid", "plot_curves", "plot_occlusion"]
+
+
+def methods_in_order(df: pd.DataFrame) -> list[str]:
+    """The ``method`` labels of ``df``: the oracle and the registered variants first, then the rest by name."""
+    from pvbench.benchmark.tables import method_order
+
+    found = sorted(df["method"].unique())
+    order = method_order()
+    return [m for m in order if m in found] + [m for m in found if m not in order]
+
+
+def _savefig(fig, path: Path) -> None:
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def plot_occlusion(data: pd.DataFrame, protocol: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for m in methods_in_order(data):
+        d = data[data["method"] == m]
+        ax.errorbar(d["bin"], d["value"], yerr=[d["value"] - d["ci_lo"], d["ci_hi"] - d["value"]], marker="o", capsize=3, label=m)
+    ax.set_xlabel("measured occlusion")
+    ax.set_ylabel("ADD(-S) accuracy, %")
+    ax.set_ylim(-2, 102)
+    ax.set_title(f"{protocol}: accuracy against occlusion")
+    ax.legend()
+    fig.tight_layout()
+    _savefig(fig, path)
+    plt.close(fig)
+
+
+def plot_curves(curves: dict, protocol: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for m, (fr, acc) in curves.items():
+        ax.plot(fr, 100 * acc, label=m)
+    ax.axvline(0.1, color="grey", lw=0.8, ls="--")
+    ax.set_xlabel("threshold, fraction of the diameter")
+    ax.set_ylabel("ADD(-S) accuracy, %")
+    ax.set_ylim(-2, 102)
+    ax.set_title(f"{protocol}: accuracy-threshold curves")
+    ax.legend()
+    fig.tight_layout()
+    _savefig(fig, path)
+    plt.close(fig)
+
+
+def overlay_folders(results_dir: Path, sub: pd.DataFrame, protocol: str) -> dict[str, list[Path]]:
+    """``{method: its models' overlay folders}`` for one protocol's rows, in the tables' method order."""
+    folders = {}
+    for m in _methods(sub):
+        pairs = sub[sub["method"] == m][["variant", "model"]].drop_duplicates().sort_values(["variant", "model"])
+        folders[m] = [overlays_dir(results_dir, protocol, v, model) for v, model in pairs.itertuples(index=False)]
+    return folders
+
+
+def overlay_grid(folders: dict[str, list[Path]], path: Path, max_rows: int = 4) -> bool:
+    """Compose saved overlays into one grid: a column per method, a row per image name.
+
+    Args:
+        folders: ``{method: folders}``; a method's overlay of an image is the
+            first of its folders holding that file name (each model saves its
+            own objects', under :func:`pvbench.workspace.overlays_dir`).
+    """
+    import cv2
+
+    names = sorted({p.name for fs in folders.values() for f in fs for p in f.glob("*.png")})[:max_rows]
+    if not names:
+        return False
+    tiles = []
+    for name in names:
+        row = []
+        for fs in folders.values():
+            found = next((f / name for f in fs if (f / name).is_file()), None)
+            row.append(cv2.imread(str(found)) if found is not None else None)
+        shape = next((t.shape for t in row if t is not None), None)
+        if shape is None:
+            continue
+        row = [t if t is not None else np.zeros(shape, np.uint8) for t in row]
+        for t, m in zip(row, folders):
+            cv2.putText(t, m, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2, cv2.LINE_AA)
+        tiles.append(np.concatenate(row, axis=1))
+    if not tiles:
+        return False
+    ok, buf = cv2.imencode(".png", np.concatenate(tiles, axis=0))
+    atomic_write_bytes(path, buf.tobytes())
+    return True
