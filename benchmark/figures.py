@@ -77,7 +77,7 @@ def plot_curves(curves: dict, protocol: str, path: Path) -> None:
 def overlay_folders(results_dir: Path, sub: pd.DataFrame, protocol: str) -> dict[str, list[Path]]:
     """``{method: its models' overlay folders}`` for one protocol's rows, in the tables' method order."""
     folders = {}
-    for m in _methods(sub):
+    for m in methods_in_order(sub):
         pairs = sub[sub["method"] == m][["variant", "model"]].drop_duplicates().sort_values(["variant", "model"])
         folders[m] = [overlays_dir(results_dir, protocol, v, model) for v, model in pairs.itertuples(index=False)]
     return folders

@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 
 from pvbench.benchmark.metrics import accuracy_curve
-from pvbench.dataset.atomic import atomic_write_bytes, atomic_write_text
+from pvbench.dataset.atomic import atomic_write_text
 from pvbench.objects import LINEMOD_IDS
 from pvbench.benchmark.figures import methods_in_order, overlay_folders, overlay_grid, plot_curves, plot_occlusion
 

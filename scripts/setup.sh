@@ -31,7 +31,12 @@ fi
 # EXTRAS=all (make test) adds every optional part: the test tools, the optional engines.
 target="."
 [ -n "${EXTRAS:-}" ] && target=".[$EXTRAS]"
-"$VENV/bin/python" -m pip install -q -e "$target" 2>&1 | grep -v "is ignored: it is neither a file nor a directory" || true
+# setuptools prints an information-only note on every editable install of a
+# package-dir layout ("be careful with folders ... same name as your
+# package"); it is dropped here, every other message passes.
+"$VENV/bin/python" -m pip install -q -e "$target" 2>&1 \
+  | sed '/BuildBackendWarning: Editable installation\./,/with strategy, WheelFile/d' \
+  | grep -v "is ignored: it is neither a file nor a directory" || true
 "$VENV/bin/python" -c "import pvbench, torch, pyrender, mujoco, cv2, trimesh, pandas" \
   || { echo "setup: the installation is incomplete (see the pip output above)" >&2; exit 1; }
 touch "$VENV/.installed"

@@ -35,7 +35,6 @@ from pvbench.errors import MeshError, PvbenchError
 from pvbench.geometry.camera import project_points
 from pvbench.geometry.raster import mask_iou, rasterize_silhouette
 from pvbench.geometry.transforms import is_rotation
-from pvbench.objects import object_name
 
 
 @dataclass

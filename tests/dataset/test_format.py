@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import shutil
 
 import numpy as np
 import pytest
 
 from pvbench.dataset import BopDataset, SceneWriter
 from pvbench.dataset.atomic import atomic_write_bytes, is_temporary, remove_stale_temporaries
-from pvbench.dataset.jsonio import Millimetres, dumps, mm_to_m, read_json
+from pvbench.dataset.jsonio import Millimetres, dumps, mm_to_m
 from pvbench.dataset.manifest import config_hash, manifest_hash, read_manifest
 from pvbench.errors import DatasetError
 from pvbench.dataset.synthetic import make_dataset
