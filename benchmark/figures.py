@@ -18,12 +18,20 @@ __all__ = ["methods_in_order", "overlay_folders", "overlay_grid", "plot_curves",
 
 
 def methods_in_order(df: pd.DataFrame) -> list[str]:
-    """The ``method`` labels of ``df``: the oracle and the registered variants first, then the rest by name."""
+    """The ``method`` labels of ``df``: the oracle, then each registered variant followed by its
+    controls and filter swaps (``pvnet+vc-head``, ``pvnet-vc/plain``), then the rest by name."""
+    import re
+
     from pvbench.benchmark.tables import method_order
 
-    found = sorted(df["method"].unique())
     order = method_order()
-    return [m for m in order if m in found] + [m for m in found if m not in order]
+
+    def key(label: str) -> tuple[int, int, str]:
+        base = re.split(r"[/+@]", label, maxsplit=1)[0]
+        rank = order.index(base) if base in order else len(order)
+        return (rank, 0 if label == base else 1, label)
+
+    return sorted(df["method"].unique(), key=key)
 
 
 def _savefig(fig, path: Path) -> None:
