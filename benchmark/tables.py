@@ -402,6 +402,8 @@ def build(results: pd.DataFrame, out: Path, protocol_refs: dict[str, str | None]
     index = ["# pvbench results", "", f"Written by pvbench {__version__} from {len(df)} result rows.", "",
              "Measured figures come from pvbench's rendered test sets; reported figures are the papers' own, on the real datasets, and are reference only.", ""]
 
+    headline: list[dict] = []
+
     def emit(table: Table) -> None:
         for ext, text in (("md", table.markdown()), ("csv", table.csv()), ("tex", table.latex())):
             p = out / "tables" / f"{table.key}.{ext}"
@@ -413,7 +415,9 @@ def build(results: pd.DataFrame, out: Path, protocol_refs: dict[str, str | None]
         index += [f"## Protocol `{protocol}`", ""]
         ref = protocol_refs.get(protocol)
         for metric in METRICS:
-            emit(accuracy_table(df, protocol, ref, metric, reported))
+            table = accuracy_table(df, protocol, ref, metric, reported)
+            emit(table)
+            headline += [r for r in table.long if r["kind"] == "measured"]
             paired = paired_table(df, protocol, metric)
             if paired is not None:
                 emit(paired)
@@ -438,10 +442,35 @@ def build(results: pd.DataFrame, out: Path, protocol_refs: dict[str, str | None]
                 index.append(f"Qualitative results (ground truth green, prediction blue):\n\n![overlays](figures/{p.name})\n")
     index += ["## Speed", ""]
     emit(speed_table(df))
+    p = out / HEADLINE_FILE
+    atomic_write_text(p, headline_csv(df, headline))
+    written.append(p)
     p = out / "index.md"
     atomic_write_text(p, "\n".join(index) + "\n")
     written.append(p)
     return written
+
+
+#: The headline figures of every protocol, object, method and metric, one per row.
+HEADLINE_FILE = "headline.csv"
+HEADLINE_COLUMNS = ["protocol", "object", "method", "metric", "value", "ci_low", "ci_high", "targets", "seeds"]
+
+
+def headline_csv(df: pd.DataFrame, measured: list[dict]) -> str:
+    """``headline.csv``: each measured accuracy cell (% of targets, 95% bootstrap CI) with the number of
+    targets and of training seeds behind it (0 for the oracle; the mean row: the objects' seeds)."""
+    counts = df.groupby(["protocol", "method", "object"])["train_seed"].nunique().to_dict()
+    most: dict[tuple[str, str], int] = {}
+    for (protocol, method, _), n in counts.items():
+        most[(protocol, method)] = max(most.get((protocol, method), 0), int(n))
+    rows = []
+    for r in measured:
+        key = (r["protocol"], r["method"])
+        n_seeds = most.get(key, 0) if r["object"] == "mean" else int(counts.get((*key, r["object"]), 0))
+        rows.append({"protocol": r["protocol"], "object": r["object"], "method": r["method"], "metric": r["metric"],
+                     "value": r["value"], "ci_low": r["ci_lo"], "ci_high": r["ci_hi"], "targets": r["n"],
+                     "seeds": n_seeds})
+    return pd.DataFrame(rows, columns=HEADLINE_COLUMNS).to_csv(index=False, float_format="%.4f")
 
 
 @dataclass

@@ -41,6 +41,9 @@ def test_a_format_1_file_reads_with_the_registered_reference_and_tables_the_same
     b = write_tables(tmp_path / "new" / "results.csv")
     assert [p.relative_to(a.out) for p in a.files] == [p.relative_to(b.out) for p in b.files]
     for pa, pb in zip(a.files, b.files):
+        if pa.name == "headline.csv":  # a format-1 file knows no training seeds: 0 there, 1 in the new one
+            assert pd.read_csv(pa)["seeds"].max() == 0 and pd.read_csv(pb)["seeds"].max() == 1
+            continue
         assert pa.read_bytes() == pb.read_bytes(), pa
 
 

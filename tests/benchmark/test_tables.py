@@ -127,3 +127,22 @@ def test_a_model_departing_from_its_papers_gets_a_footnote(tmp_path):
         md = (tmp_path / "out" / "tables" / f"lm-{key}.md").read_text()
         assert f"_pvnet: {note}._" in md
         assert "cos-pvnet: paper" not in md
+
+
+def test_headline_csv_has_every_measured_cell_with_its_interval_and_seeds(tmp_path):
+    df = fake_results()
+    write_results(tmp_path / "results.csv", df)
+    build(read_results(tmp_path / "results.csv"), tmp_path / "out", {"lm": "LINEMOD", "lmo": "LM-O"}, None)
+    head = pd.read_csv(tmp_path / "out" / "headline.csv")
+    assert list(head.columns) == ["protocol", "object", "method", "metric", "value", "ci_low", "ci_high", "targets", "seeds"]
+    # 2 protocols x 3 objects (cat, duck, mean) x 4 methods x 3 metrics
+    assert len(head) == 2 * 3 * 4 * 3
+    assert set(head["metric"]) == {"proj2d", "add", "cm5deg"} and "reported" not in " ".join(head["method"])
+    assert (head["ci_low"] <= head["value"]).all() and (head["value"] <= head["ci_high"]).all()
+    oracle = head[head["method"] == "oracle"]
+    assert (oracle["value"] == 100.0).all() and (oracle["seeds"] == 0).all()
+    assert (head.loc[head["method"] == "pvnet", "seeds"] == 1).all()
+    cat_add = head[(head["protocol"] == "lmo") & (head["object"] == "cat") & (head["method"] == "pvnet-vc")
+                   & (head["metric"] == "add")]
+    md = (tmp_path / "out" / "tables" / "lmo-add.md").read_text()
+    assert f"{cat_add['value'].item():.1f} [{cat_add['ci_low'].item():.1f}, {cat_add['ci_high'].item():.1f}]" in md
