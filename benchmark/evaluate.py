@@ -124,11 +124,11 @@ def _quality(ds: BopDataset, sample, lab, gt_id: int, est: _Estimate, pts: np.nd
     return {**s, "kp_err_px": kp_err, "mask_iou": metrics.mask_iou(est.mask, sample.masks_visib[gt_id])}
 
 
-def _labels(predictor) -> dict:
+def _labels(predictor, pixel_filter: str | None) -> dict:
     """``filter``, ``method``, ``train_seed`` and ``model_notes`` of a row (``predictor`` None: the oracle)."""
     if predictor is None:
         return {"filter": "plain", "method": "oracle", "train_seed": None, "model_notes": ""}
-    return {"filter": predictor.filter.name, "method": predictor.label,
+    return {"filter": pixel_filter, "method": predictor.label_for(pixel_filter),
             "train_seed": predictor.meta.train_config.get("seed"),
             "model_notes": "; ".join(predictor.meta.extra.get("deviations") or [])}
 
@@ -137,6 +137,68 @@ def _times(timing: dict[str, float], extra_ms: float) -> dict[str, float]:
     """``net_ms``, ``vote_ms``, ``pnp_ms`` and ``other_ms`` (preparation plus ``extra_ms``) of one estimate."""
     return {"net_ms": timing.get("network", 0.0), "vote_ms": timing.get("voting", 0.0), "pnp_ms": timing.get("pnp", 0.0),
             "other_ms": timing.get("prepare", 0.0) + extra_ms}
+
+
+@dataclass
+class _Run:
+    """What every row of one :func:`evaluate` call shares (``saved``: overlays written per model)."""
+
+    ds: BopDataset
+    obj_id: int
+    protocol: str
+    pts: np.ndarray
+    kp3d: np.ndarray
+    mesh: object
+    seed: int
+    reference: str | None
+    results_dir: Path | None
+    overlays: int
+    saved: dict
+
+
+def _image_rows(run: _Run, sample, lab, variant: str, model_name: str, predictor, fname: str | None,
+                preds: dict, wall_s: float, load_ms: float) -> list[dict]:
+    """The rows of one method (a model voted with filter ``fname``, or the oracle) on the targets of one image."""
+    ds, obj_id, protocol, pts, kp3d, mesh = run.ds, run.obj_id, run.protocol, run.pts, run.kp3d, run.mesh
+    seed, reference, results_dir, overlays, saved = run.seed, run.reference, run.results_dir, run.overlays, run.saved
+    info = ds.models.info(obj_id)
+    K = lab.camera.K
+    image_rows = []
+    for gt_id, t in enumerate(lab.targets):
+        if t.obj_id != obj_id:
+            continue
+        t_metric = time.perf_counter()  # the metrics, and the network's mask resized to the image
+        if predictor is None:
+            est = _oracle_estimate(sample, gt_id, kp3d, t.T_m2c, K, seed)
+            wall_s += time.perf_counter() - t_metric
+            t_metric = time.perf_counter()
+        else:
+            est = _network_estimate(preds[obj_id], lab.camera.width, lab.camera.height)
+        quality = _quality(ds, sample, lab, gt_id, est, pts, len(kp3d) - 1)
+        metric_ms = 1000 * (time.perf_counter() - t_metric)
+        image_rows.append({
+            "results_format": RESULTS_FORMAT, "pvbench_version": __version__, "variant": variant, "model": model_name,
+            "object": info.name, "obj_id": obj_id, "protocol": protocol, "scene_id": lab.scene_id, "im_id": lab.im_id,
+            "gt_id": gt_id, "symmetric": info.symmetric, "diameter_m": info.diameter,
+            "occlusion": (t.occlusion_measured if t.occlusion_measured is not None else 1.0 - t.visib_fract),
+            "reason": "" if est.ok else est.reason, "pose_accepted": bool(est.ok), **quality,
+            **_times(est.timing, metric_ms + load_ms),
+            "device": str(getattr(predictor, "device", "cpu")),
+            "reference": reference or "",
+            "R_est": format_vector(est.R if _has_pose(est) else None),
+            "t_est_m": format_vector(est.t if _has_pose(est) else None),
+            **_labels(predictor, fname),
+        })
+        key = (variant, model_name)
+        ablation = predictor is not None and fname != predictor.filter.name  # another filter: same network
+        if results_dir is not None and not ablation and saved.get(key, 0) < overlays:
+            name = f"{info.name}_{lab.scene_id:06d}_{lab.im_id:06d}_{gt_id}.png"
+            folder = overlays_dir(results_dir, protocol, variant, model_name)
+            atomic_write_bytes(folder / name, _overlay(sample.rgb, K, t.T_m2c, _pose_matrix(est), mesh.corners))
+            saved[key] = saved.get(key, 0) + 1
+    for row in image_rows:  # one time per image: the oracle's runs on every target of it add up
+        row["time_s"] = wall_s
+    return image_rows
 
 
 def evaluate(
@@ -173,55 +235,23 @@ def evaluate(
         labels = labels[:count]
     methods = [(v, m, p) for v, m, p in predictors] + ([("oracle", "oracle", None)] if oracle else [])
     rows: list[dict] = []
-    saved: dict[tuple[str, str], int] = {}
+    run = _Run(ds, obj_id, protocol, pts, kp3d, mesh, seed, reference, results_dir, overlays, saved={})
     bar = Progress(len(labels) * len(methods), f"evaluate {protocol}/{info.name}", unit="pred") if progress else None
     for lab in labels:
         t_load = time.perf_counter()
         sample = ds.load(lab, depth=False)
         load_ms = 1000 * (time.perf_counter() - t_load)
-        K = lab.camera.K
         for variant, model_name, predictor in methods:
-            preds, wall_s = {}, 0.0
-            if predictor is not None:
-                t_predict = time.perf_counter()
-                preds = {p.obj_id: p for p in predictor.predict(sample.rgb, lab.camera)}
-                wall_s = time.perf_counter() - t_predict
-            image_rows = []
-            for gt_id, t in enumerate(lab.targets):
-                if t.obj_id != obj_id:
-                    continue
-                t_metric = time.perf_counter()  # the metrics, and the network's mask resized to the image
-                if predictor is None:
-                    est = _oracle_estimate(sample, gt_id, kp3d, t.T_m2c, K, seed)
-                    wall_s += time.perf_counter() - t_metric
-                    t_metric = time.perf_counter()
-                else:
-                    est = _network_estimate(preds[obj_id], lab.camera.width, lab.camera.height)
-                quality = _quality(ds, sample, lab, gt_id, est, pts, len(kp3d) - 1)
-                metric_ms = 1000 * (time.perf_counter() - t_metric)
-                image_rows.append({
-                    "results_format": RESULTS_FORMAT, "pvbench_version": __version__, "variant": variant, "model": model_name,
-                    "object": info.name, "obj_id": obj_id, "protocol": protocol, "scene_id": lab.scene_id, "im_id": lab.im_id,
-                    "gt_id": gt_id, "symmetric": info.symmetric, "diameter_m": info.diameter,
-                    "occlusion": (t.occlusion_measured if t.occlusion_measured is not None else 1.0 - t.visib_fract),
-                    "reason": "" if est.ok else est.reason, "pose_accepted": bool(est.ok), **quality,
-                    **_times(est.timing, metric_ms + load_ms / len(methods)),
-                    "device": str(getattr(predictor, "device", "cpu")),
-                    "reference": reference or "",
-                    "R_est": format_vector(est.R if _has_pose(est) else None),
-                    "t_est_m": format_vector(est.t if _has_pose(est) else None),
-                    **_labels(predictor),
-                })
-                key = (variant, model_name)
-                ablation = predictor is not None and "/" in predictor.label  # another filter: same network
-                if results_dir is not None and not ablation and saved.get(key, 0) < overlays:
-                    name = f"{info.name}_{lab.scene_id:06d}_{lab.im_id:06d}_{gt_id}.png"
-                    folder = overlays_dir(results_dir, protocol, variant, model_name)
-                    atomic_write_bytes(folder / name, _overlay(sample.rgb, K, t.T_m2c, _pose_matrix(est), mesh.corners))
-                    saved[key] = saved.get(key, 0) + 1
-            for row in image_rows:  # one time per image: the oracle's runs on every target of it add up
-                row["time_s"] = wall_s
-            rows.extend(image_rows)
+            # one network run per image; each of the predictor's filters votes on its outputs
+            runs = predictor.predict_all(sample.rgb, lab.camera) if predictor is not None else {None: []}
+            for fname, predictions in runs.items():
+                preds = {p.obj_id: p for p in predictions}
+                # a filter's time: the shared preparation and network, then its own voting and PnP
+                wall_s = sum(p.timings_ms["voting"] + p.timings_ms["pnp"] for p in predictions) / 1000
+                if predictions:
+                    wall_s += (predictions[0].timings_ms["prepare"] + predictions[0].timings_ms["network"]) / 1000
+                rows.extend(_image_rows(run, sample, lab, variant, model_name, predictor, fname, preds, wall_s,
+                                        load_ms / len(methods)))
             if bar:
                 bar.update(1)
     if bar:

@@ -143,21 +143,11 @@ def _check_filters(pixel_filter: str | None, also: Sequence[str]) -> tuple[str |
 
 
 def _predictors(folder: Path, device: str | None, pixel_filter: str | None, also: tuple[str, ...]) -> list:
-    """The model's predictor (its own filter, or ``pixel_filter``), then one per ablation filter it supports."""
+    """The model's predictor: its own filter (or ``pixel_filter``), plus the ablation filters it supports,
+    all voting on one network run per image."""
     from pvbench.pvnet.predict import Predictor
 
-    from pvbench.pvnet.filters import PIXEL_FILTERS
-
-    main = Predictor(folder, device=device, pixel_filter=pixel_filter)
-    out = [main]
-    has_conf = getattr(main.model, "conf_range", None) is not None
-    for name in also:
-        if name == main.filter.name:
-            continue
-        if PIXEL_FILTERS.get(name).needs_conf and not has_conf:
-            continue
-        out.append(Predictor(folder, device=device, pixel_filter=name))
-    return out
+    return [Predictor(folder, device=device, pixel_filter=pixel_filter, also_filters=also)]
 
 
 def _scene_available(scene: str) -> bool:

@@ -120,11 +120,15 @@ class Predictor:
         pixel_filter: vote with this registered pixel filter (``plain``,
             ``pvnet-vc``, ``cos-pvnet``) instead of the variant's own; a filter
             that needs a ``conf`` output the network lacks is refused.
+        also_filters: further filters :meth:`predict_all` votes with on the
+            same network outputs (ablations); the main filter and those the
+            network cannot feed (no ``conf``) are left out.
     """
 
     def __init__(self, checkpoint: str | Path, device: str | None = None, models: ModelSet | None = None,
                  voting: VotingConfig = VotingConfig(), pnp: PnPConfig = PnPConfig(),
-                 method: str = "uncertainty", seed: int = 0, pixel_filter: str | None = None):
+                 method: str = "uncertainty", seed: int = 0, pixel_filter: str | None = None,
+                 also_filters: tuple[str, ...] = ()):
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.model, self.meta = load_model(checkpoint, device=self.device)
         self.checkpoint = Path(checkpoint)
@@ -133,6 +137,10 @@ class Predictor:
         if self.filter.needs_conf and getattr(self.model, "conf_range", None) is None:
             raise PvbenchError(f"{checkpoint}: pixel filter '{self.filter.name}' needs the 'conf' output, "
                                f"which a '{self.meta.variant}' network does not have")
+        has_conf = getattr(self.model, "conf_range", None) is not None
+        extra = [get_pixel_filter(n) for n in dict.fromkeys(also_filters)]
+        #: the filters :meth:`predict_all` votes with, the main one first
+        self.filters = (self.filter, *(f for f in extra if f.name != self.filter.name and (has_conf or not f.needs_conf)))
         self.models = models or _training_models(self.meta)
         k = self.meta.num_keypoints
         self.keypoints_3d = {}
@@ -149,11 +157,24 @@ class Predictor:
     @property
     def label(self) -> str:
         """The method label of this predictor in results and tables (:func:`method_label`)."""
-        return method_label(self.meta.variant, str(self.meta.train_config.get("strategy", "full")), self.filter.name)
+        return self.label_for(self.filter.name)
 
-    @torch.inference_mode()
+    def label_for(self, pixel_filter: str) -> str:
+        """The method label of this model voted with ``pixel_filter``."""
+        return method_label(self.meta.variant, str(self.meta.train_config.get("strategy", "full")), pixel_filter)
+
     def predict(self, rgb: np.ndarray, camera: Camera) -> list[Prediction]:
         """Poses of the model's objects in ``rgb`` (H, W, 3) uint8, taken with ``camera``."""
+        return self.predict_all(rgb, camera, self.filters[:1])[self.filter.name]
+
+    @torch.inference_mode()
+    def predict_all(self, rgb: np.ndarray, camera: Camera,
+                    filters: tuple | None = None) -> dict[str, list[Prediction]]:
+        """``{filter name: poses}`` for each of ``filters`` (default :attr:`filters`), from one network run.
+
+        Each prediction's ``timings_ms`` holds the shared preparation and
+        network times and its own filter's voting and PnP times.
+        """
         if (rgb.shape[1], rgb.shape[0]) != (camera.width, camera.height):
             raise PvbenchError(f"image is {rgb.shape[1]}x{rgb.shape[0]} but the camera is {camera.width}x{camera.height}")
         t0 = time.perf_counter()
@@ -163,6 +184,11 @@ class Predictor:
         outputs = {name: prep.unpad(v) for name, v in raw.items()}
         _sync(self.device)
         t2 = time.perf_counter()
+        shared = {"prepare": 1000 * (t1 - t0), "network": 1000 * (t2 - t1)}
+        return {f.name: self._poses(outputs, prep, camera, f, shared) for f in (filters or self.filters)}
+
+    def _poses(self, outputs: dict, prep, camera: Camera, flt, shared: dict[str, float]) -> list[Prediction]:
+        """Vote with ``flt`` and solve PnP for every object of the network ``outputs``."""
         scale = np.array([prep.original_hw[1] / prep.input_hw[1], prep.original_hw[0] / prep.input_hw[0]])
         out = []
         k = self.meta.num_keypoints
@@ -171,8 +197,8 @@ class Predictor:
             mask = one["seg"][1] > one["seg"][0]
             gen = torch.Generator(device="cpu").manual_seed(self.seed)
             ta = time.perf_counter()
-            votes = vote_keypoints(mask, one["vertex"], one.get("conf") if self.filter.needs_conf else None,
-                                   self.voting, gen, variant=self.filter)
+            votes = vote_keypoints(mask, one["vertex"], one.get("conf") if flt.needs_conf else None,
+                                   self.voting, gen, variant=flt)
             tb = time.perf_counter()
             # PnP in the original image's pixels and K (the acceptance bound is in those pixels)
             kps = prep.to_original(votes.mean)
@@ -184,8 +210,7 @@ class Predictor:
             tc = time.perf_counter()
             out.append(Prediction(
                 ref.name, ref.id, bool(pose.ok), pose.reason if not pose.ok else "", pose.R, pose.t, kps, cov,
-                mask.cpu().numpy(),
-                {"prepare": 1000 * (t1 - t0), "network": 1000 * (t2 - t1), "voting": 1000 * (tb - ta), "pnp": 1000 * (tc - tb)},
+                mask.cpu().numpy(), {**shared, "voting": 1000 * (tb - ta), "pnp": 1000 * (tc - tb)},
                 votes.n_pixels_used.cpu().numpy(),
             ))
         return out
