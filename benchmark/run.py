@@ -142,12 +142,13 @@ def _check_filters(pixel_filter: str | None, also: Sequence[str]) -> tuple[str |
     return pixel_filter, tuple(dict.fromkeys(n for n in also if n))
 
 
-def _predictors(folder: Path, device: str | None, pixel_filter: str | None, also: tuple[str, ...]) -> list:
+def _predictors(folder: Path, device: str | None, pixel_filter: str | None, also: tuple[str, ...],
+                pipeline: str = "auto") -> list:
     """The model's predictor: its own filter (or ``pixel_filter``), plus the ablation filters it supports,
     all voting on one network run per image."""
     from pvbench.pvnet.predict import Predictor
 
-    return [Predictor(folder, device=device, pixel_filter=pixel_filter, also_filters=also)]
+    return [Predictor(folder, device=device, pixel_filter=pixel_filter, also_filters=also, pipeline=pipeline)]
 
 
 def _scene_available(scene: str) -> bool:
@@ -190,6 +191,7 @@ def evaluate_protocols(
     backend: str = "auto",
     rerender: bool = False,
     pixel_filter: str | None = None,
+    pipeline: str = "auto",
     also_filters: Sequence[str] = ("plain",),
 ) -> EvaluationSummary:
     """Score the trained models (and the oracle) on the protocols; write the results.
@@ -214,6 +216,10 @@ def evaluate_protocols(
         also_filters: ablation rows: each model is also scored with each of
             these filters that differs from the one it votes with and that its
             outputs support (``pvnet-vc/plain``: the same network, every pixel voting).
+        pipeline: ``"auto"`` (each model's own: two stages for a model
+            trained on object-centric crops), ``"two-stage"`` or ``"full"``
+            (:class:`~pvbench.pvnet.predict.Predictor`); a pipeline other
+            than the model's own is labelled ``:pipeline``.
 
     Raises:
         PvbenchError: bad names or numbers, no model, nothing to evaluate.
@@ -287,7 +293,7 @@ def _evaluate_protocol(protocol: Protocol, objects: list[str], models: list[_Mod
             folder = _render_protocol_set(protocol, obj, obj_id, count or protocol.count, root, workers, backend, rerender)
             data = BopDataset(folder, "test")
         predictors = [(m.variant, m.folder.name, p) for m in models if obj in m.objects
-                      for p in _predictors(m.folder, device, *filters)]
+                      for p in _predictors(m.folder, device, *filters, pipeline=pipeline)]
         rows += evaluate(data, obj_id, protocol.name, predictors, oracle=oracle, count=count, results_dir=out,
                          overlays=overlays, reference=protocol.reference_dataset)
     return rows

@@ -40,7 +40,9 @@ import numpy as np
 
 from pvbench.errors import PvbenchError
 
-__all__ = ["NO_AUGMENT", "AugmentConfig", "augment_sample"]
+from .crops import CropSpec, apply_affine, crop_affine, warp_image, warp_labels
+
+__all__ = ["NO_AUGMENT", "AugmentConfig", "augment_object_crop", "augment_sample"]
 
 
 @dataclass(frozen=True)
@@ -55,6 +57,11 @@ class AugmentConfig:
         blur_prob: probability of a Gaussian blur (CoS-PVNet: 0.5).
         blur_sigma: its sigma range in input pixels (our choice).
         brightness, contrast: factor ranges (CoS-PVNet: 0.9 to 1.1).
+        crop_scale_range: object-centric crops only: scale jitter (ours: 0.7
+            to 1.4, so one network also serves the first, whole-image pass,
+            where objects at 0.5 to 1 m differ in size by 2x).
+        crop_shift: object-centric crops only: shift of the object by up to
+            this fraction of the crop side per axis (ours: 0.15).
     """
 
     enabled: bool = True
@@ -65,12 +72,16 @@ class AugmentConfig:
     blur_sigma: tuple[float, float] = (0.3, 1.0)
     brightness: tuple[float, float] = (0.9, 1.1)
     contrast: tuple[float, float] = (0.9, 1.1)
+    crop_scale_range: tuple[float, float] = (0.7, 1.4)
+    crop_shift: float = 0.15
 
     def __post_init__(self) -> None:
         for name in ("crop_prob", "blur_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise PvbenchError(f"augmentation '{name}' must be in [0, 1], got {getattr(self, name)!r}")
-        for name in ("scale_range", "blur_sigma", "brightness", "contrast"):
+        if not 0.0 <= self.crop_shift <= 0.5:
+            raise PvbenchError(f"augmentation 'crop_shift' must be in [0, 0.5], got {self.crop_shift!r}")
+        for name in ("scale_range", "blur_sigma", "brightness", "contrast", "crop_scale_range"):
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
                 raise PvbenchError(f"augmentation '{name}' must be (low, high) with 0 < low <= high, got {(lo, hi)}")
@@ -159,12 +170,53 @@ def augment_sample(
     out_kp = keypoints @ m[:, :2].T + m[:, 2]
     img = out_rgb.astype(np.float32)
     if config.enabled:
-        if rng.random() < config.blur_prob:
-            img = cv2.GaussianBlur(img, (0, 0), float(rng.uniform(*config.blur_sigma)))
-        contrast = rng.uniform(*config.contrast)
-        brightness = rng.uniform(*config.brightness)
-        img = (img - img.mean()) * contrast + img.mean()
-        img = np.clip(img * brightness, 0.0, 255.0)
+        img = _photometric(img, config, rng)
     return img, out_labels, out_kp, m
 
 
+def _photometric(img: np.ndarray, config: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
+    """Blur (with ``blur_prob``), then contrast about the mean grey and brightness, clipped to 0..255."""
+    if rng.random() < config.blur_prob:
+        img = cv2.GaussianBlur(img, (0, 0), float(rng.uniform(*config.blur_sigma)))
+    contrast = rng.uniform(*config.contrast)
+    brightness = rng.uniform(*config.brightness)
+    img = (img - img.mean()) * contrast + img.mean()
+    return np.clip(img * brightness, 0.0, 255.0)
+
+
+
+
+def augment_object_crop(
+    rgb: np.ndarray,
+    labels: np.ndarray,
+    keypoints: np.ndarray,
+    centre: np.ndarray,
+    extent: float,
+    crop: CropSpec,
+    config: AugmentConfig,
+    rng: np.random.Generator,
+    fill_rgb: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """An object-centric crop (:mod:`pvbench.pvnet.crops`) with jitter, blur and colour.
+
+    The anchor object's centre ``centre`` and projected diameter ``extent``
+    (image pixels) fix the crop; with augmentation on, its scale is jittered by
+    a factor uniform in ``config.crop_scale_range``, it is rotated by up to
+    ``config.rotation_deg`` about the centre and shifted by up to
+    ``config.crop_shift`` of the crop side per axis (the error a first pass
+    makes in finding the object), then blurred and colour-jittered as
+    :func:`augment_sample` does. Returns the same tuple as :func:`augment_sample`.
+    """
+    if config.enabled:
+        mult = rng.uniform(*config.crop_scale_range)
+        angle = rng.uniform(-config.rotation_deg, config.rotation_deg)
+        shift = rng.uniform(-config.crop_shift * crop.size, config.crop_shift * crop.size, 2)
+    else:
+        mult, angle, shift = 1.0, 0.0, np.zeros(2)
+    m, s = crop_affine(centre, extent, crop, mult, angle, shift)
+    img = warp_image(rgb, m, s, crop.size, fill_rgb)
+    out_labels = warp_labels(labels, m, crop.size)
+    out_kp = apply_affine(keypoints, m)
+    if config.enabled:
+        img = _photometric(img, config, rng)
+    return img, out_labels, out_kp, m

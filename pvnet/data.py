@@ -69,7 +69,8 @@ from pvbench.dataset.reader import BopDataset
 from pvbench.errors import PvbenchError
 from pvbench.geometry.camera import Camera
 
-from .augment import NO_AUGMENT, AugmentConfig, augment_sample
+from .augment import NO_AUGMENT, AugmentConfig, augment_object_crop, augment_sample
+from .crops import CropSpec, projected_diameter
 
 __all__ = [
     "IMAGENET_MEAN",
@@ -350,6 +351,10 @@ class PoseDataset(Dataset):
         cache: keep the decoded, resized images in memory.
         min_visible_pixels: an image counts for an object when its visible mask
             has at least this many pixels at full resolution.
+        object_crop: :class:`~pvbench.pvnet.crops.CropSpec`: train on
+            object-centric crops (the object at a fixed size whatever its
+            distance; ``spec``'s scale then plays no part and ``crop_hw`` must
+            be the crop's square); None: crops of the image at ``spec``'s scale.
 
     ``dataset[i]`` is a dict: ``image`` ``(3, h, w)`` float32; ``mask``
     ``(h, w)`` bool (``C = 1``) or int64 label map; ``keypoints_2d`` ``(K, 2)``
@@ -373,6 +378,7 @@ class PoseDataset(Dataset):
         with_vertex: bool = True,
         cache: bool = False,
         min_visible_pixels: int = 20,
+        object_crop: CropSpec | None = None,
     ) -> None:
         if not obj_ids:
             raise PvbenchError("no objects to train on")
@@ -390,8 +396,15 @@ class PoseDataset(Dataset):
         self.with_vertex = with_vertex
         self.cache = cache
         self.min_visible_pixels = int(min_visible_pixels)
+        self.object_crop = object_crop
+        if object_crop is not None:
+            if self.crop_hw is None:
+                self.crop_hw = (object_crop.size, object_crop.size)
+            if self.crop_hw != (object_crop.size, object_crop.size):
+                raise PvbenchError(f"object-centric crops are {object_crop.size}x{object_crop.size}, "
+                                   f"but the training crop is {self.crop_hw[0]}x{self.crop_hw[1]}")
         self.epoch = 0
-        self._cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
         self.items = self._select_items()
         if not self.items:
             names = ", ".join(f"'{source.models.info(i).name}' (id {i})" if i in source.models else f"id {i}"
@@ -433,8 +446,22 @@ class PoseDataset(Dataset):
     def __len__(self) -> int:
         return len(self.items)
 
-    def _decoded(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Resized ``rgb`` (h, w, 3) uint8, label map (h, w) uint8, keypoints (C, K, 2) float64."""
+    def projected_diameters(self) -> np.ndarray:
+        """Every target's projected diameter in full-resolution pixels (from the labels, no image read)."""
+        out = []
+        for item in self.items:
+            lab = self.source.labels[item.label_index]
+            for g in item.gt_ids:
+                if g >= 0:
+                    t = lab.targets[g]
+                    out.append(projected_diameter(lab.camera.K, self.source.models.info(t.obj_id).diameter,
+                                                  t.T_m2c[2, 3]))
+        return np.array(out)
+
+    def _decoded(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``rgb`` (h, w, 3) uint8, label map (h, w) uint8, keypoints (C, K, 2) float64 and
+        projected diameters (C,) (0 for an absent object): resized to the input
+        scale, or at full resolution for object-centric crops."""
         if index in self._cache:
             return self._cache[index]
         item = self.items[index]
@@ -443,16 +470,21 @@ class PoseDataset(Dataset):
         h, w = sample.rgb.shape[:2]
         labels = np.zeros((h, w), np.uint8)
         kps = np.zeros((self.num_classes, self.num_keypoints, 2))
+        extents = np.zeros(self.num_classes)
         for c, g in enumerate(item.gt_ids):
             if g < 0:
                 continue
             labels[sample.masks_visib[g] & (labels == 0)] = c + 1
             kps[c] = self.source.keypoints_2d(lab, g, self.num_keypoints - 1)
-        rgb = resize_image(sample.rgb, self.spec)
-        h2, w2 = rgb.shape[:2]
-        labels = resize_label_map(labels, (w2, h2), self.num_classes)
-        kps = to_input_pixels(kps, (h, w), (h2, w2))
-        out = (rgb, labels, kps)
+            t = lab.targets[g]
+            extents[c] = projected_diameter(lab.camera.K, self.source.models.info(t.obj_id).diameter, t.T_m2c[2, 3])
+        rgb = sample.rgb
+        if self.object_crop is None:
+            rgb = resize_image(sample.rgb, self.spec)
+            h2, w2 = rgb.shape[:2]
+            labels = resize_label_map(labels, (w2, h2), self.num_classes)
+            kps = to_input_pixels(kps, (h, w), (h2, w2))
+        out = (rgb, labels, kps, extents)
         if self.cache:
             self._cache[index] = out
         return out
@@ -462,10 +494,15 @@ class PoseDataset(Dataset):
         return np.random.default_rng(np.random.SeedSequence([self.seed, self.epoch, int(index)]))
 
     def __getitem__(self, index: int) -> dict[str, Tensor]:
-        rgb, labels, kps = self._decoded(index)
+        rgb, labels, kps, extents = self._decoded(index)
         rng = self.rng(index)
         present = [c for c, g in enumerate(self.items[index].gt_ids) if g >= 0]
         anchor = present[int(rng.integers(len(present)))] if len(present) > 1 else present[0]
+        if self.object_crop is not None:
+            img, lab_out, kp_out, _ = augment_object_crop(
+                rgb, labels, kps, kps[anchor, 0], float(extents[anchor]), self.object_crop, self.augment, rng,
+                self.spec.fill_rgb())
+            return self._pack(index, img, lab_out, kp_out)
         crop = self.crop_hw
         if crop is None:
             h, w = labels.shape

@@ -27,7 +27,8 @@ from pvbench.errors import PvbenchError
 from pvbench.geometry.camera import Camera
 
 from .checkpoint import CheckpointMeta, load_model
-from .data import prepare_input
+from .crops import CropSpec, apply_affine, crop_affine, invert_affine, projected_diameter, warp_image, warp_labels
+from .data import normalize_image, prepare_input
 from .pnp import PnPConfig, solve_pnp
 from .filters import get_pixel_filter
 from .voting import VotingConfig, vote_keypoints
@@ -123,12 +124,23 @@ class Predictor:
         also_filters: further filters :meth:`predict_all` votes with on the
             same network outputs (ablations); the main filter and those the
             network cannot feed (no ``conf``) are left out.
+        pipeline: ``"auto"`` (a model trained on object-centric crops runs in
+            two stages, any other on the whole image), ``"two-stage"`` or
+            ``"full"`` (one pass over the whole image at the model's input scale).
+
+    Two stages (:mod:`pvbench.pvnet.crops`): the first pass runs on the whole
+    image at the model's input scale and votes with the main filter; each
+    object's centre (its voted centre keypoint, else the centroid of its mask)
+    and projected diameter (from the first pose's depth, else 1.1 x the larger
+    side of its mask's box) place a crop at the training scale, and the second
+    pass on that crop gives the keypoints, the pose and the mask (warped back
+    into the image). Every filter votes on the same second-pass outputs.
     """
 
     def __init__(self, checkpoint: str | Path, device: str | None = None, models: ModelSet | None = None,
                  voting: VotingConfig = VotingConfig(), pnp: PnPConfig = PnPConfig(),
                  method: str = "uncertainty", seed: int = 0, pixel_filter: str | None = None,
-                 also_filters: tuple[str, ...] = ()):
+                 also_filters: tuple[str, ...] = (), pipeline: str = "auto"):
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.model, self.meta = load_model(checkpoint, device=self.device)
         self.checkpoint = Path(checkpoint)
@@ -141,6 +153,15 @@ class Predictor:
         extra = [get_pixel_filter(n) for n in dict.fromkeys(also_filters)]
         #: the filters :meth:`predict_all` votes with, the main one first
         self.filters = (self.filter, *(f for f in extra if f.name != self.filter.name and (has_conf or not f.needs_conf)))
+        crop = self.meta.train_config.get("object_crop")
+        if pipeline not in PIPELINES:
+            raise PvbenchError(f"unknown pipeline '{pipeline}'; known: {', '.join(PIPELINES)}")
+        if pipeline == "two-stage" and not crop:
+            raise PvbenchError(f"{checkpoint}: pipeline 'two-stage' needs a model trained on object-centric crops "
+                               f"(pvbench train --object-crop SIDE)")
+        #: the crop of the second pass, or None for one whole-image pass
+        self.crop = CropSpec.from_dict(crop) if crop and pipeline != "full" else None
+        self.pipeline = "two-stage" if self.crop is not None else "full"
         self.models = models or _training_models(self.meta)
         k = self.meta.num_keypoints
         self.keypoints_3d = {}
@@ -149,6 +170,7 @@ class Predictor:
                 raise PvbenchError(f"{checkpoint}: object {ref.name} (id {ref.id}) is not in the model set ({self.models.describe()})")
             kp = self.models.keypoints(ref.id, k - 1)
             self.keypoints_3d[ref.id] = kp
+        self.diameters = {ref.id: self.models.info(ref.id).diameter for ref in self.meta.objects}
 
     @property
     def variant(self) -> str:
@@ -161,7 +183,9 @@ class Predictor:
 
     def label_for(self, pixel_filter: str) -> str:
         """The method label of this model voted with ``pixel_filter``."""
-        return method_label(self.meta.variant, str(self.meta.train_config.get("strategy", "full")), pixel_filter)
+        label = method_label(self.meta.variant, str(self.meta.train_config.get("strategy", "full")), pixel_filter)
+        own = "two-stage" if self.meta.train_config.get("object_crop") else "full"
+        return label if self.pipeline == own else f"{label}:{self.pipeline}"
 
     def predict(self, rgb: np.ndarray, camera: Camera) -> list[Prediction]:
         """Poses of the model's objects in ``rgb`` (H, W, 3) uint8, taken with ``camera``."""
@@ -185,35 +209,130 @@ class Predictor:
         _sync(self.device)
         t2 = time.perf_counter()
         shared = {"prepare": 1000 * (t1 - t0), "network": 1000 * (t2 - t1)}
-        return {f.name: self._poses(outputs, prep, camera, f, shared) for f in (filters or self.filters)}
+        k = self.meta.num_keypoints
+        views = [_View(_split_object(outputs, c, k, self.meta.num_classes), prep.to_original,
+                       np.array([prep.original_hw[1] / prep.input_hw[1], prep.original_hw[0] / prep.input_hw[0]]),
+                       None) for c in range(self.meta.num_classes)]
+        if self.crop is not None:
+            views = [self._second_pass(rgb, camera, c, view, shared) for c, view in enumerate(views)]
+        return {f.name: self._poses(views, camera, f, shared) for f in (filters or self.filters)}
 
-    def _poses(self, outputs: dict, prep, camera: Camera, flt, shared: dict[str, float]) -> list[Prediction]:
-        """Vote with ``flt`` and solve PnP for every object of the network ``outputs``."""
-        scale = np.array([prep.original_hw[1] / prep.input_hw[1], prep.original_hw[0] / prep.input_hw[0]])
+    def _vote_and_solve(self, view: _View, obj_id: int, camera: Camera, flt):
+        """``(mask, votes, keypoints, covariances, pose, (voting ms, pnp ms))``; keypoints and covariances in image pixels."""
+        mask = view.outputs["seg"][1] > view.outputs["seg"][0]
+        gen = torch.Generator(device="cpu").manual_seed(self.seed)
+        ta = time.perf_counter()
+        votes = vote_keypoints(mask, view.outputs["vertex"], view.outputs.get("conf") if flt.needs_conf else None,
+                               self.voting, gen, variant=flt)
+        tb = time.perf_counter()
+        # PnP in the original image's pixels and K (the acceptance bound is in those pixels)
+        kps = view.to_original(votes.mean)
+        cov = votes.cov.detach().cpu().double().numpy() * np.outer(view.scale, view.scale)[None]
+        pose = solve_pnp(self.keypoints_3d[obj_id], kps, camera.K, cov=cov, valid=votes.valid.cpu().numpy(),
+                         method=self.method, config=self.pnp)
+        tc = time.perf_counter()
+        return mask, votes, kps, cov, pose, (1000 * (tb - ta), 1000 * (tc - tb))
+
+    def _second_pass(self, rgb: np.ndarray, camera: Camera, c: int, first: _View, shared: dict[str, float]) -> _View:
+        """The crop around object ``c`` placed by the first pass, and the network's outputs on it."""
+        ta = time.perf_counter()
+        ref = self.meta.objects[c]
+        mask, votes, kps, _, pose, _ = self._vote_and_solve(first, ref.id, camera, self.filter)
+        place = _crop_placement(mask.cpu().numpy(), votes.valid.cpu().numpy(), kps, pose, camera,
+                                self.diameters[ref.id], first.scale)
+        tb = time.perf_counter()
+        shared["first_pass_voting"] = shared.get("first_pass_voting", 0.0) + 1000 * (tb - ta)
+        if place is None:
+            return dataclasses.replace(first, failed="the first pass found no object pixel")
+        m, s = crop_affine(place[0], place[1], self.crop)
+        patch = warp_image(rgb, m, s, self.crop.size, self.meta.input.fill_rgb())
+        x = normalize_image(patch, self.meta.input)[None].to(self.device)
+        if self.device.type == "cpu":
+            x = x.contiguous(memory_format=torch.channels_last)
+        tc = time.perf_counter()
+        raw = self.model(x)
+        _sync(self.device)
+        td = time.perf_counter()
+        shared["prepare"] += 1000 * (tc - tb)
+        shared["network"] += 1000 * (td - tc)
+        inv = invert_affine(m)
+        return _View(_split_object(raw, c, self.meta.num_keypoints, self.meta.num_classes),
+                     lambda p, inv=inv: apply_affine(_numpy(p), inv), np.array([1.0 / s, 1.0 / s]), None,
+                     crop_to_image=inv, image_hw=rgb.shape[:2])
+
+    def _poses(self, views: list[_View], camera: Camera, flt, shared: dict[str, float]) -> list[Prediction]:
+        """Vote with ``flt`` and solve PnP for every object (one view each)."""
         out = []
         k = self.meta.num_keypoints
         for c, ref in enumerate(self.meta.objects):
-            one = _split_object(outputs, c, k, self.meta.num_classes)
-            mask = one["seg"][1] > one["seg"][0]
-            gen = torch.Generator(device="cpu").manual_seed(self.seed)
-            ta = time.perf_counter()
-            votes = vote_keypoints(mask, one["vertex"], one.get("conf") if flt.needs_conf else None,
-                                   self.voting, gen, variant=flt)
-            tb = time.perf_counter()
-            # PnP in the original image's pixels and K (the acceptance bound is in those pixels)
-            kps = prep.to_original(votes.mean)
-            cov = votes.cov.detach().cpu().double().numpy() * np.outer(scale, scale)[None]
-            pose = solve_pnp(self.keypoints_3d[ref.id], kps, camera.K, cov=cov, valid=votes.valid.cpu().numpy(),
-                             method=self.method, config=self.pnp)
+            view = views[c]
+            if view.failed:
+                out.append(Prediction(ref.name, ref.id, False, view.failed, None, None, np.full((k, 2), np.nan),
+                                      np.full((k, 2, 2), np.nan), np.zeros((camera.height, camera.width), bool),
+                                      {**shared, "voting": 0.0, "pnp": 0.0}, np.zeros(k, np.int64)))
+                continue
+            mask, votes, kps, cov, pose, (t_vote, t_pnp) = self._vote_and_solve(view, ref.id, camera, flt)
             if not pose.ok and votes.reason and pose.n_keypoints < self.pnp.min_keypoints:
                 pose = dataclasses.replace(pose, reason=f"{pose.reason}; {votes.reason}")
-            tc = time.perf_counter()
+            mask_np = mask.cpu().numpy()
+            if view.crop_to_image is not None:  # the crop's mask, back in the image
+                mask_np = warp_labels(mask_np.astype(np.uint8), view.crop_to_image, 0,
+                                      size_wh=(camera.width, camera.height)) > 0
             out.append(Prediction(
                 ref.name, ref.id, bool(pose.ok), pose.reason if not pose.ok else "", pose.R, pose.t, kps, cov,
-                mask.cpu().numpy(), {**shared, "voting": 1000 * (tb - ta), "pnp": 1000 * (tc - tb)},
-                votes.n_pixels_used.cpu().numpy(),
+                mask_np, {**shared, "voting": t_vote, "pnp": t_pnp}, votes.n_pixels_used.cpu().numpy(),
             ))
         return out
+
+
+@dataclass
+class _View:
+    """One object's network outputs and how their pixels map to the image's.
+
+    Attributes:
+        outputs: ``seg`` (2, h, w), ``vertex``, optional ``conf`` of the object.
+        to_original: points in the outputs' pixels -> image pixels.
+        scale: ``(sx, sy)`` image pixels per output pixel (for covariances).
+        failed: why there is no estimate (None when there are outputs to vote on).
+        crop_to_image: the 2x3 map of a second-pass crop back to the image (None: whole image).
+        image_hw: the image's size.
+    """
+
+    outputs: dict
+    to_original: object
+    scale: np.ndarray
+    failed: str | None
+    crop_to_image: np.ndarray | None = None
+    image_hw: tuple[int, int] | None = None
+
+
+def _numpy(points) -> np.ndarray:
+    return points.detach().cpu().double().numpy() if isinstance(points, torch.Tensor) else np.asarray(points, np.float64)
+
+
+def _crop_placement(mask: np.ndarray, valid: np.ndarray, keypoints: np.ndarray, pose, camera: Camera,
+                    diameter: float, scale: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """``(centre, projected diameter)`` in image pixels from a first pass, or None without an object pixel.
+
+    Centre: the voted centre keypoint (row 0) when it has an estimate, else the
+    mask's centroid. Diameter: from the first pose's depth when there is a pose
+    in front of the camera, else 1.1 x the larger side of the mask's box.
+    """
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return None
+    if valid[0] and np.all(np.isfinite(keypoints[0])):
+        centre = keypoints[0]
+    else:
+        centre = np.array([(xs.mean() + 0.5) * scale[0] - 0.5, (ys.mean() + 0.5) * scale[1] - 0.5])
+    if pose.t is not None and np.isfinite(pose.t[2]) and pose.t[2] > 0:
+        extent = projected_diameter(camera.K, diameter, float(pose.t[2]))
+    else:
+        extent = 1.1 * max((xs.max() - xs.min() + 1) * scale[0], (ys.max() - ys.min() + 1) * scale[1])
+    return np.asarray(centre, np.float64), float(extent)
+
+
+PIPELINES = ("auto", "two-stage", "full")
 
 
 def method_label(variant: str, strategy: str, pixel_filter: str) -> str:

@@ -123,6 +123,15 @@ class Profile:
             segmentation in a short run (``tiny``, 200 steps: cos-pvnet's mean
             mask IoU on ``lm`` 0.00 with the full weight from the start, 0.40
             without the term).
+        object_crop: train on object-centric crops of this side
+            (:mod:`pvbench.pvnet.crops`; ``crop`` must be its square) and
+            predict in two stages (the whole image at the scale that gives the
+            training objects' median size, then a crop around each object); 0:
+            crops of the image at ``input_scale`` and one whole-image pass.
+        object_fraction: the object's projected diameter over the crop side.
+        encoder: the encoder the network starts from: ``""`` (random init),
+            ``"geometry"`` (the packaged encoder pretrained on pvbench's own
+            renders, :mod:`pvbench.pvnet.pretrain`) or a file.
         source: where the settings come from.
     """
 
@@ -149,6 +158,9 @@ class Profile:
     model_options: tuple[tuple[str, Any], ...] = ()
     loss_scale: str = "channel-mean"
     e_rampup: float = 0.0
+    object_crop: int = 0
+    object_fraction: float = 0.6
+    encoder: str = ""
     source: str = ""
 
     def __post_init__(self) -> None:
@@ -185,6 +197,12 @@ class Profile:
             raise self._fail(f"amp must be one of {', '.join(AMP_MODES)}, got {self.amp!r}")
         if not 0.0 <= self.e_rampup <= 1.0:
             raise self._fail(f"e_rampup must be a fraction in [0, 1], got {self.e_rampup!r}")
+        if self.object_crop:
+            from .crops import CropSpec
+
+            CropSpec(self.object_crop, self.object_fraction)  # validates both
+            if tuple(int(c) for c in self.crop) != (self.object_crop, self.object_crop):
+                raise self._fail(f"object-centric crops are {self.object_crop}x{self.object_crop}; crop must match, got {self.crop!r}")
         if self.num_workers < 0 or self.warmup_steps < 0 or self.checkpoint_every < 0:
             raise self._fail("workers, warm-up and checkpoint interval must be >= 0")
         InputSpec(self.input_scale)  # validates the scale

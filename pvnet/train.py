@@ -58,6 +58,8 @@ from .checkpoint import (
     load_state_checked,
     save_checkpoint,
 )
+from .crops import CropSpec, first_pass_scale
+from .pretrain import encoder_record, load_encoder
 from .data import AugmentConfig, InputSpec, PoseDataset
 from .determinism import deterministic_mode, epoch_batches, seed_int
 from .device import native_bf16, resolve_amp, resolve_device
@@ -315,10 +317,14 @@ def _setup(opts: TrainOptions) -> _Setup:
     obj_ids = source.models.resolve(",".join(opts.objects))
     names = [source.models.info(i).name for i in obj_ids]
     spec = InputSpec(profile.input_scale)
+    crop_spec = CropSpec(profile.object_crop, profile.object_fraction) if profile.object_crop else None
     dataset = PoseDataset(
         source, obj_ids, spec, profile.crop, profile.augment, num_keypoints=opts.num_keypoints,
-        seed=opts.seed, with_vertex=False, cache=profile.cache_images,
+        seed=opts.seed, with_vertex=False, cache=profile.cache_images, object_crop=crop_spec,
     )
+    if crop_spec is not None:
+        # the first (whole-image) pass runs at the scale that gives the training objects their crop size
+        spec = InputSpec(first_pass_scale(crop_spec, dataset.projected_diameters()))
     batch_size = min(profile.batch_size, len(dataset))
     steps_per_epoch = max(1, len(dataset) // batch_size)
     total_steps = profile.steps if profile.steps is not None else profile.epochs * steps_per_epoch
@@ -330,11 +336,14 @@ def _setup(opts: TrainOptions) -> _Setup:
     loss_options = _loss_options(opts.variant, spec)
     loss_weights = loss_weights_for(profile, opts.num_keypoints)
     init_info, backbone = _weight_files(opts)
+    encoder = encoder_record(profile.encoder) if backbone is None and init_info is None else None
     run_config = {
         "variant": opts.variant, "objects": names, "object_ids": obj_ids, "model": model_config,
         "profile": profile.to_dict(), "input": spec.to_dict(), "seed": opts.seed, "strategy": opts.strategy,
         "init_from": init_info, "backbone_weights": backbone, "loss": {"weights": loss_weights, "options": loss_options},
         "data": {k: data_info[k] for k in ("root", "split", "manifest_hash")}, "batch_size_used": batch_size,
+        "object_crop": crop_spec.to_dict() if crop_spec is not None else None,
+        "encoder": encoder,
     }
     run_config = json.loads(json.dumps(run_config))
     out = Path(opts.out).expanduser().resolve() if opts.out else default_model_dir(opts.variant, names, profile.name)
@@ -375,6 +384,9 @@ def _build_model(opts: TrainOptions, setup: _Setup, resuming: bool) -> tuple[nn.
         if setup.backbone is not None and not resuming:
             cfg["backbone_weights"] = setup.backbone["path"]
         model = create_model(opts.variant, **cfg)
+    encoder = setup.run_config.get("encoder")
+    if encoder is not None and not resuming:
+        load_encoder(model.encoder, Path(encoder["path"]))
     init_meta = None
     if opts.init_from is not None and not resuming:
         init_meta = init_from(model, Path(opts.init_from).expanduser(), objects=setup.names,

@@ -11,6 +11,7 @@ from __future__ import annotations
 COMMANDS: dict[str, tuple[str, str]] = {
     "render": ("pvbench.commands.render", "render an occluded, pose-labelled dataset (BOP format)"),
     "train": ("pvbench.commands.train", "train a PVNet variant on a dataset"),
+    "pretrain": ("pvbench.commands.pretrain", "pretrain the shared encoder on pvbench's own renders"),
     "predict": ("pvbench.commands.predict", "predict poses in images with a trained model"),
     "evaluate": ("pvbench.commands.evaluate", "score trained models (and the oracle) on the protocols"),
     "tables": ("pvbench.commands.tables", "paper-style tables and figures from evaluation results"),

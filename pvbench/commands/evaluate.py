@@ -45,6 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", default="auto", help="rendering backend for missing test sets")
     parser.add_argument("--rerender", action="store_true",
                         help="render again protocol test sets that were rendered with other settings")
+    parser.add_argument("--pipeline", default="auto", choices=("auto", "two-stage", "full"),
+                        help="auto: two stages for models trained on object-centric crops, else the whole image; "
+                             "full: one whole-image pass (labelled ':full')")
     parser.add_argument("--filter", dest="pixel_filter", metavar="FILTER",
                         help="vote every model with this pixel filter (plain, pvnet-vc, cos-pvnet) instead of "
                              "its variant's own; rows labelled variant/FILTER")
@@ -61,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         count=args.count, bop_dir=args.bop_dir, bop_split=args.bop_split,
         bop_reference=parse_reference(args.bop_reference), out=args.out, device=args.device,
         oracle=not args.no_oracle, overlays=args.overlays, workers=args.workers, backend=args.backend,
-        rerender=args.rerender, pixel_filter=args.pixel_filter,
+        rerender=args.rerender, pixel_filter=args.pixel_filter, pipeline=args.pipeline,
         also_filters=() if args.also_filters.strip().lower() == "none" else _names(args.also_filters) or (),
     )
     print(summary.report())

@@ -26,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="voting seed")
     parser.add_argument("--filter", dest="pixel_filter", metavar="FILTER",
                         help="vote with this pixel filter (plain, pvnet-vc, cos-pvnet) instead of the variant's own")
+    parser.add_argument("--pipeline", default="auto", choices=("auto", "two-stage", "full"),
+                        help="auto: two stages for a model trained on object-centric crops, else the whole image")
 
 
 def _dataset_context(image: Path):
@@ -60,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     from pvbench.pvnet.predict import Predictor
 
     predictor = Predictor(args.checkpoint, device=args.device, method=args.pnp, seed=args.seed,
-                          pixel_filter=args.pixel_filter)
+                          pixel_filter=args.pixel_filter, pipeline=args.pipeline)
     results = []
     for image in args.images:
         rgb = read_rgb(image)
@@ -75,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             raise PvbenchError(f"{image}: a {w}x{h} image outside a dataset needs --camera fx,fy,cx,cy")
         preds = predictor.predict(rgb, camera)
-        entry = {"image": str(image), "camera_K": camera.K.tolist(), "variant": predictor.variant, "pixel_filter": predictor.filter.name, "objects": [p.as_dict() for p in preds]}
+        entry = {"image": str(image), "camera_K": camera.K.tolist(), "variant": predictor.variant, "pixel_filter": predictor.filter.name, "pipeline": predictor.pipeline, "objects": [p.as_dict() for p in preds]}
         results.append(entry)
         if args.overlay:
             img = rgb.copy()

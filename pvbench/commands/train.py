@@ -60,6 +60,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--width", type=float, help="channel multiplier (1.0 = ResNet-18)")
     g.add_argument("--input-scale", type=float, help="image scale (0.25: 640x480 -> 160x120)")
     g.add_argument("--crop", type=_crop, help="training crop HxW at the input scale, multiples of 8")
+    g.add_argument("--object-crop", type=int, metavar="SIDE",
+                   help="train on object-centric SIDExSIDE crops and predict in two stages (0: off)")
+    g.add_argument("--object-fraction", type=float, help="object diameter / crop side of --object-crop (0.6)")
     g.add_argument("--lr-schedule", choices=("step", "cosine", "constant"))
     g.add_argument("--amp", choices=("none", "bf16", "auto"),
                    help="bf16 autocast; none: fp32; auto: bf16 where the device computes it natively")
@@ -72,6 +75,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="full: train every layer; vc-head: the spherical-robot paper's PVNet-VC training "
                         "(freeze all but the last layer, Adam 5e-3), needs --init-from")
     s.add_argument("--init-from", type=Path, help="start from this checkpoint's weights (e.g. a trained pvnet)")
+    s.add_argument("--encoder", metavar="NAME|FILE",
+                   help="start the encoder from this pretrained encoder: 'geometry' (packaged, `pvbench pretrain`), "
+                        "a file, or 'none' (the profile's choice by default)")
     s.add_argument("--backbone-weights", type=Path,
                    help="a local torchvision-layout ResNet-18 state dict for the encoder (width 1.0); "
                         "without it the encoder starts from scratch")
@@ -129,7 +135,11 @@ def run(args: argparse.Namespace) -> int:
         "epochs": args.epochs, "steps": args.steps, "batch_size": args.batch_size, "lr": args.lr,
         "width": args.width, "input_scale": args.input_scale, "crop": args.crop,
         "lr_schedule": args.lr_schedule, "amp": args.amp,
+        "object_crop": args.object_crop, "object_fraction": args.object_fraction,
+        "encoder": None if args.encoder is None else ("" if args.encoder == "none" else args.encoder),
     }
+    if args.object_crop and args.crop is None:
+        overrides["crop"] = (args.object_crop, args.object_crop)
     for name in ("epochs", "steps", "batch_size", "workers", "checkpoint_every"):
         value = getattr(args, name)
         if value is not None and value < (0 if name in ("workers", "checkpoint_every") else 1):

@@ -1,0 +1,271 @@
+"""Object-centric crops: the map, the training samples it gives, the two-stage predictor, the pretrained encoder."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pvbench.dataset.reader import BopDataset
+from pvbench.dataset.synthetic import make_dataset
+from pvbench.errors import PvbenchError
+from pvbench.pvnet.crops import (
+    CropSpec,
+    apply_affine,
+    crop_affine,
+    first_pass_scale,
+    invert_affine,
+    projected_diameter,
+    warp_image,
+    warp_labels,
+)
+from pvbench.pvnet.data import AugmentConfig, InputSpec, PoseDataset
+from pvbench.pvnet.predict import Predictor, _crop_placement
+from pvbench.pvnet.profiles import get_profile
+from pvbench.pvnet.pretrain import (
+    PretextData,
+    PretextNet,
+    PretrainConfig,
+    encoder_record,
+    load_encoder,
+    pretrain,
+)
+from pvbench.pvnet.registry import create_model
+from pvbench.pvnet.train import TrainOptions, train
+
+DUCK, CAT = 9, 6
+
+
+@pytest.fixture(scope="module")
+def duck_root(tmp_path_factory, models):
+    root = tmp_path_factory.mktemp("crop_data")
+    make_dataset(root, models, [DUCK, CAT], n_images=6, seed=11)
+    return root
+
+
+# --- the map ---------------------------------------------------------------------------------
+
+
+def test_crop_affine_puts_the_object_at_the_crop_scale() -> None:
+    spec = CropSpec(size=96, object_fraction=0.5)
+    centre, extent = np.array([300.0, 200.0]), 120.0
+    m, s = crop_affine(centre, extent, spec)
+    assert s == pytest.approx(0.5 * 96 / 120)
+    # the centre lands on the crop's centre; a diameter's length becomes 0.5 of the side
+    c, e = apply_affine(np.array([centre, centre + [extent, 0.0]]), m)
+    assert c.tolist() == pytest.approx([47.5, 47.5])
+    assert np.linalg.norm(e - c) == pytest.approx(48.0)
+    # jitter: scale, rotation about the centre, shift in crop pixels
+    m2, s2 = crop_affine(centre, extent, spec, scale_mult=1.25, angle_deg=90.0, shift=(3.0, -2.0))
+    c2, e2 = apply_affine(np.array([centre, centre + [extent, 0.0]]), m2)
+    assert c2.tolist() == pytest.approx([50.5, 45.5])
+    assert (e2 - c2).tolist() == pytest.approx([0.0, 60.0], abs=1e-9)
+    back = apply_affine(apply_affine(np.array([[10.0, 20.0], [400.0, 300.0]]), m2), invert_affine(m2))
+    assert np.allclose(back, [[10.0, 20.0], [400.0, 300.0]])
+
+
+@pytest.mark.parametrize("bad", [dict(size=90), dict(size=8), dict(object_fraction=0.0), dict(object_fraction=3.0)])
+def test_crop_spec_rejects_bad_values(bad) -> None:
+    with pytest.raises(PvbenchError, match="crop"):
+        CropSpec(**bad)
+
+
+def test_crop_affine_rejects_a_bad_extent() -> None:
+    with pytest.raises(PvbenchError, match="extent"):
+        crop_affine(np.zeros(2), float("nan"), CropSpec())
+
+
+def test_projected_diameter_and_first_pass_scale() -> None:
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    assert projected_diameter(K, 0.1, 0.5) == pytest.approx(100.0)
+    spec = CropSpec(size=96, object_fraction=0.5)
+    assert first_pass_scale(spec, np.array([80.0, 96.0, 120.0])) == pytest.approx(0.5)
+    assert first_pass_scale(spec, np.array([])) == 0.5
+
+
+def test_warp_image_keeps_a_flat_image_flat_and_a_point_in_place() -> None:
+    img = np.full((480, 640, 3), 100, np.uint8)
+    img[240, 320] = 255  # one bright pixel at (x 320, y 240)
+    spec = CropSpec(size=32, object_fraction=1.0)
+    for extent in (16.0, 64.0):  # magnify, and shrink through the area pre-filter (s = 0.5)
+        m, s = crop_affine(np.array([320.0, 240.0]), extent, spec)
+        out = warp_image(img, m, s, 32, (0.0, 0.0, 0.0))
+        assert out.shape == (32, 32, 3) and out.dtype == np.float32
+        assert np.abs(out[:4, :4] - 100).max() < 1e-3  # far from the bright pixel: flat
+        peak = np.unravel_index(np.argmax(out[..., 0]), (32, 32))
+        assert abs(peak[0] - 15.5) <= 1 and abs(peak[1] - 15.5) <= 1
+    labels = np.zeros((480, 640), np.uint8)
+    labels[230:251, 310:331] = 1
+    m, _ = crop_affine(np.array([320.0, 240.0]), 42.0, spec)
+    lab = warp_labels(labels, m, 32)
+    assert set(np.unique(lab)) == {0, 1} and lab[16, 16] == 1 and lab[0, 0] == 0
+
+
+# --- training samples ------------------------------------------------------------------------
+
+
+def test_pose_dataset_object_crops_fix_the_object_scale(duck_root) -> None:
+    source = BopDataset(duck_root, "train")
+    spec = CropSpec(size=64, object_fraction=0.5)
+    plain = PoseDataset(source, [DUCK], InputSpec(0.5), None, AugmentConfig(enabled=False), object_crop=spec)
+    assert plain.crop_hw == (64, 64)
+    for i in range(len(plain)):
+        item = plain[i]
+        assert item["image"].shape == (3, 64, 64) and item["mask"].any()
+        kp = item["keypoints_2d"].numpy()
+        # no jitter: the centre keypoint is the crop's centre ...
+        assert kp[0].tolist() == pytest.approx([31.5, 31.5], abs=1e-4)
+        # ... and image distances scale by fraction * side / projected diameter
+        lab = source.labels[plain.items[i].label_index]
+        g = plain.items[i].gt_ids[0]
+        full = source.keypoints_2d(lab, g, 8)
+        t = lab.targets[g]
+        s = 0.5 * 64 / projected_diameter(lab.camera.K, source.models.info(DUCK).diameter, t.T_m2c[2, 3])
+        assert np.linalg.norm(kp[1] - kp[0]) == pytest.approx(s * np.linalg.norm(full[1] - full[0]), rel=1e-6)
+    jittered = PoseDataset(source, [DUCK], InputSpec(0.5), None, AugmentConfig(), object_crop=spec, seed=4)
+    a, b = jittered[0], jittered[0]
+    assert torch.equal(a["image"], b["image"])  # seeded per sample
+    assert not np.allclose(a["keypoints_2d"][0].numpy(), [31.5, 31.5])
+    assert len(plain.projected_diameters()) == len(plain)
+
+
+def test_pose_dataset_object_crop_must_match_the_training_crop(duck_root) -> None:
+    with pytest.raises(PvbenchError, match="object-centric crops are 64x64"):
+        PoseDataset(BopDataset(duck_root, "train"), [DUCK], InputSpec(0.5), (96, 96), object_crop=CropSpec(64))
+
+
+def test_profile_checks_object_crop_settings() -> None:
+    cpu = get_profile("tiny")
+    with pytest.raises(PvbenchError, match="crop must match"):
+        cpu.with_overrides(object_crop=64, crop=(96, 96))
+    with pytest.raises(PvbenchError, match="crop object_fraction"):
+        cpu.with_overrides(object_crop=64, crop=(64, 64), object_fraction=5.0)
+    ok = cpu.with_overrides(object_crop=64, crop=(64, 64))
+    assert ok.object_crop == 64
+
+
+# --- the first pass places the crop ------------------------------------------------------------
+
+
+class _Pose:
+    def __init__(self, t):
+        self.t = None if t is None else np.asarray(t, float)
+
+
+def test_crop_placement_uses_the_centre_keypoint_and_the_first_pose_depth() -> None:
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    from pvbench.geometry.camera import Camera
+
+    cam = Camera(500.0, 500.0, 320.0, 240.0, 640, 480)
+    mask = np.zeros((240, 320), bool)
+    mask[100:120, 150:170] = True  # at input scale 0.5
+    kps = np.array([[330.0, 225.0], [0.0, 0.0]])
+    centre, extent = _crop_placement(mask, np.array([True, True]), kps, _Pose([0, 0, 0.5]), cam, 0.1, np.array([2.0, 2.0]))
+    assert centre.tolist() == [330.0, 225.0] and extent == pytest.approx(100.0)
+    # no centre estimate and no pose: the mask's centroid and box, in image pixels
+    centre, extent = _crop_placement(mask, np.array([False, True]), kps, _Pose(None), cam, 0.1, np.array([2.0, 2.0]))
+    assert centre.tolist() == pytest.approx([(159.5 + 0.5) * 2 - 0.5, (109.5 + 0.5) * 2 - 0.5])
+    assert extent == pytest.approx(1.1 * 40)
+    assert _crop_placement(np.zeros((4, 4), bool), np.array([True]), kps, _Pose(None), cam, 0.1, np.ones(2)) is None
+
+
+# --- end to end: a crop-trained model predicts in two stages --------------------------------------
+
+
+@pytest.fixture(scope="module")
+def crop_model(duck_root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("crop_model")
+    train(TrainOptions(variant="pvnet", objects=("duck",), profile="tiny", data=duck_root, out=out,
+                       overrides={"steps": 3, "object_crop": 64, "crop": (64, 64)}, progress=False))
+    return out
+
+
+def test_two_stage_prediction(crop_model, duck_root) -> None:
+    meta = json.loads((crop_model / "model.json").read_text())
+    assert meta["pipeline"] == "two-stage" and meta["object_crop"] == {"size": 64, "object_fraction": 0.6}
+    ds = BopDataset(duck_root, "train")
+    sample = ds.load(0, depth=False)
+    cam = ds.labels[0].camera
+    two = Predictor(crop_model, device="cpu")
+    full = Predictor(crop_model, device="cpu", pipeline="full")
+    assert two.pipeline == "two-stage" and full.pipeline == "full"
+    assert two.label == "pvnet" and full.label == "pvnet:full"
+    for p in (two.predict(sample.rgb, cam)[0], full.predict(sample.rgb, cam)[0]):
+        assert p.keypoints.shape == (9, 2) and p.covariances.shape == (9, 2, 2)
+        assert set(p.timings_ms) >= {"prepare", "network", "voting", "pnp"}
+    p2 = two.predict(sample.rgb, cam)[0]
+    # the second pass's mask comes back at the image's size (or the first pass found nothing)
+    assert p2.mask.shape == (480, 640) or "first pass" in p2.reason
+
+
+def test_two_stage_needs_a_crop_model(tmp_path, duck_root) -> None:
+    out = tmp_path / "m"
+    train(TrainOptions(variant="pvnet", objects=("duck",), profile="tiny", data=duck_root, out=out,
+                       overrides={"steps": 1}, progress=False))
+    with pytest.raises(PvbenchError, match="object-centric crops"):
+        Predictor(out, device="cpu", pipeline="two-stage")
+    with pytest.raises(PvbenchError, match="unknown pipeline"):
+        Predictor(out, device="cpu", pipeline="sideways")
+
+
+# --- the pretrained encoder ---------------------------------------------------------------------
+
+
+def test_pretrain_writes_an_encoder_every_variant_loads(duck_root, tmp_path) -> None:
+    cfg = PretrainConfig(width=0.25, crop=CropSpec(32, 0.6), steps=3, batch_size=2, min_visible_pixels=20)
+    data = PretextData(duck_root, "train", cfg)
+    assert data.obj_ids == [CAT, DUCK]
+    batch = data.batch(np.random.default_rng(0), 2)
+    assert batch["image"].shape == (2, 3, 32, 32) and batch["coords"].shape == (2, 3, 32, 32)
+    obj = batch["seg"] > 0
+    assert obj.any() and batch["depth_valid"][obj].all()
+    # object coordinates are points of the object (within half a diameter of its frame's origin, plus slack)
+    assert batch["coords"].permute(0, 2, 3, 1)[obj].norm(dim=-1).max() < 1.0
+    path = tmp_path / "enc.pt"
+    summary = pretrain(data, path, cfg, log=lambda line: None)
+    assert path.is_file() and summary["config"]["steps"] == 3
+    net = PretextNet(0.25, 2)
+    for variant in ("pvnet", "pvnet-vc", "cos-pvnet"):
+        model = create_model(variant, width=0.25, num_keypoints=9)
+        meta = load_encoder(model.encoder, path)
+        assert meta["objects"] == [CAT, DUCK]
+        state = torch.load(path, weights_only=True)["state_dict"]
+        key = "layer1.0.conv1.weight"
+        assert torch.equal(model.encoder.state_dict()[key], state[key].float())
+    wrong = create_model("pvnet", width=0.5, num_keypoints=9)
+    with pytest.raises(PvbenchError, match="does not fit"):
+        load_encoder(wrong.encoder, path)
+    del net
+
+
+def test_encoder_record_errors(tmp_path) -> None:
+    assert encoder_record("") is None
+    with pytest.raises(PvbenchError, match="not found"):
+        encoder_record(str(tmp_path / "missing.pt"))
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a torch file")
+    rec = encoder_record(str(bad))
+    assert rec["sha256"] and rec["name"] == str(bad)
+    with pytest.raises(PvbenchError, match="not a readable encoder file"):
+        load_encoder(create_model("pvnet", width=0.25).encoder, Path(rec["path"]))
+
+
+def test_train_starts_from_the_encoder(duck_root, tmp_path) -> None:
+    cfg = PretrainConfig(width=0.25, crop=CropSpec(32, 0.6), steps=1, batch_size=2, min_visible_pixels=20)
+    enc = tmp_path / "enc.pt"
+    pretrain(PretextData(duck_root, "train", cfg), enc, cfg, log=lambda line: None)
+    out = tmp_path / "m"
+    res = train(TrainOptions(variant="pvnet", objects=("duck",), profile="tiny", data=duck_root, out=out,
+                             overrides={"steps": 1, "lr": 1e-12, "encoder": str(enc)}, progress=False))
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=True)
+    state = ckpt["model"]
+    enc_state = torch.load(enc, weights_only=True)["state_dict"]
+    key = "layer2.0.conv1.weight"
+    # one step at lr 1e-12: the encoder is (to fp16 rounding) the pretrained one
+    assert torch.allclose(state[f"encoder.{key}"].float(), enc_state[key].float(), atol=1e-3)
+    meta = json.loads((out / "model.json").read_text())
+    assert meta["encoder"] == str(enc)
+    assert res is not None
