@@ -226,9 +226,15 @@ def _plain(value: Any) -> Any:
 
 
 def save_checkpoint(
-    path: str | Path, model: nn.Module, meta: CheckpointMeta, optimizer: torch.optim.Optimizer | None = None
+    path: str | Path, model: nn.Module, meta: CheckpointMeta, optimizer: torch.optim.Optimizer | None = None,
+    trained: nn.Module | None = None,
 ) -> None:
-    """Write the checkpoint atomically (the old file stays intact if this is interrupted)."""
+    """Write the checkpoint atomically (the old file stays intact if this is interrupted).
+
+    ``model`` is what predictions use; with an average of the weights (EMA),
+    ``model`` is the average and ``trained`` the optimised weights a resume
+    continues from (stored as ``"trained"``).
+    """
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     payload = {
         "format": CHECKPOINT_FORMAT,
@@ -237,6 +243,8 @@ def save_checkpoint(
         "model": state,
         "optimizer": None if optimizer is None else optimizer.state_dict(),
     }
+    if trained is not None:
+        payload["trained"] = {k: v.detach().cpu() for k, v in trained.state_dict().items()}
     buf = io.BytesIO()
     torch.save(payload, buf)
     atomic_write_bytes(path, buf.getvalue())
@@ -297,6 +305,7 @@ class LoadedCheckpoint:
     meta: CheckpointMeta
     model_state: dict[str, Tensor]
     optimizer_state: dict[str, Any] | None
+    trained_state: dict[str, Tensor] | None = None
 
 
 def _describe_objects(objects: Sequence[ObjectRef] | Sequence[str]) -> str:
@@ -351,7 +360,9 @@ def load_checkpoint(
     if num_keypoints is not None and meta.num_keypoints != num_keypoints:
         raise PvbenchError(f"{path}: the checkpoint has {meta.num_keypoints} keypoints, not {num_keypoints}")
     opt = raw.get("optimizer")
-    return LoadedCheckpoint(path, meta, dict(raw["model"]), dict(opt) if isinstance(opt, Mapping) else None)
+    trained = raw.get("trained")
+    return LoadedCheckpoint(path, meta, dict(raw["model"]), dict(opt) if isinstance(opt, Mapping) else None,
+                            dict(trained) if isinstance(trained, Mapping) else None)
 
 
 def load_state_checked(model: nn.Module, state: Mapping[str, Tensor], where: str | Path) -> None:

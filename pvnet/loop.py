@@ -76,8 +76,9 @@ class TrainingLoop:
     """The optimisation loop: batches, steps, the log and the checkpoints."""
 
     def __init__(self, settings: LoopSettings, model: nn.Module, optimizer: torch.optim.Optimizer,
-                 dataset: PoseDataset) -> None:
+                 dataset: PoseDataset, ema: nn.Module | None = None) -> None:
         self.s, self.model, self.optimizer, self.dataset = settings, model, optimizer, dataset
+        self.ema = ema  # torch.optim.swa_utils.AveragedModel, updated after every step
         self.use_bf16 = resolve_amp(settings.profile.amp, settings.device)
         self.step = 0
 
@@ -118,6 +119,8 @@ class TrainingLoop:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
+        if self.ema is not None:
+            self.ema.update_parameters(self.model)
         return {k: float(v.detach()) for k, v in terms.items()} | {"lr": lr}
 
     def _due(self) -> bool:

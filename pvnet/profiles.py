@@ -132,6 +132,8 @@ class Profile:
         encoder: the encoder the network starts from: ``""`` (random init),
             ``"geometry"`` (the packaged encoder pretrained on pvbench's own
             renders, :mod:`pvbench.pvnet.pretrain`) or a file.
+        ema_decay: keep an exponential moving average of the weights (and BN
+            statistics) with this decay per step and use it as the model (0: none).
         source: where the settings come from.
     """
 
@@ -161,6 +163,7 @@ class Profile:
     object_crop: int = 0
     object_fraction: float = 0.6
     encoder: str = ""
+    ema_decay: float = 0.0
     source: str = ""
 
     def __post_init__(self) -> None:
@@ -203,6 +206,8 @@ class Profile:
             CropSpec(self.object_crop, self.object_fraction)  # validates both
             if tuple(int(c) for c in self.crop) != (self.object_crop, self.object_crop):
                 raise self._fail(f"object-centric crops are {self.object_crop}x{self.object_crop}; crop must match, got {self.crop!r}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise self._fail(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
         if self.num_workers < 0 or self.warmup_steps < 0 or self.checkpoint_every < 0:
             raise self._fail("workers, warm-up and checkpoint interval must be >= 0")
         InputSpec(self.input_scale)  # validates the scale

@@ -399,13 +399,20 @@ def _build_model(opts: TrainOptions, setup: _Setup, resuming: bool) -> tuple[nn.
 
 
 def _restore(model: nn.Module, optimizer: torch.optim.Optimizer, state: LoadedCheckpoint | None,
-             setup: _Setup) -> tuple[int, float]:
+             setup: _Setup, ema: nn.Module | None = None) -> tuple[int, float]:
     """Load a resumed run's weights, optimizer and log (or start an empty log); ``(start step, elapsed s)``."""
     if state is None:
         setup.out.mkdir(parents=True, exist_ok=True)
         rewrite_log(setup.log, [])
         return 0, 0.0
-    load_state_checked(model, state.model_state, setup.checkpoint)
+    if ema is not None:
+        if state.trained_state is None:
+            raise PvbenchError(f"{setup.checkpoint}: no optimised weights beside the average to resume from")
+        load_state_checked(model, state.trained_state, setup.checkpoint)
+        load_state_checked(ema.module, state.model_state, setup.checkpoint)
+        ema.n_averaged.fill_(state.meta.step)
+    else:
+        load_state_checked(model, state.model_state, setup.checkpoint)
     if state.optimizer_state is not None:
         try:
             optimizer.load_state_dict(state.optimizer_state)
@@ -470,15 +477,19 @@ def train(opts: TrainOptions) -> TrainResult:
         model, init_meta = _build_model(opts, setup, resuming=resume_state is not None)
         params = [p for p in model.parameters() if p.requires_grad]
         optimizer = torch.optim.Adam(params, lr=setup.profile.lr, weight_decay=setup.profile.weight_decay)
-        start_step, elapsed_before = _restore(model, optimizer, resume_state, setup)
+        ema = weight_average(model, setup.profile.ema_decay)
+        start_step, elapsed_before = _restore(model, optimizer, resume_state, setup, ema)
         deviations = run_deviations(opts, setup.profile)
         _note_deviations(setup.log, deviations)
-        loop = TrainingLoop(_loop_settings(opts, setup), model, optimizer, setup.dataset)
+        loop = TrainingLoop(_loop_settings(opts, setup), model, optimizer, setup.dataset, ema)
         t_start = time.perf_counter()
 
         def save(step: int) -> None:
             meta = _meta(opts, setup, init_meta, step, elapsed_before + time.perf_counter() - t_start)
-            save_checkpoint(setup.checkpoint, model, meta, optimizer)
+            if ema is None:
+                save_checkpoint(setup.checkpoint, model, meta, optimizer)
+            else:
+                save_checkpoint(setup.checkpoint, ema.module, meta, optimizer, trained=model)
             write_description(setup.out, meta, setup.profile, setup.log, setup.device)
 
         images = loop.run(start_step, save)
@@ -490,6 +501,19 @@ def train(opts: TrainOptions) -> TrainResult:
         final_losses=mean_terms(records[-5:]), wall_s=wall, images_per_s=images / wall if wall > 0 else 0.0,
         device=str(setup.device), deviations=tuple(deviations),
     )
+
+
+def weight_average(model: nn.Module, decay: float) -> torch.optim.swa_utils.AveragedModel | None:
+    """torch's exponential moving average of ``model``'s weights and buffers (None for ``decay == 0``).
+
+    The average is what the checkpoint's ``model`` holds and what predictions
+    use; BN statistics are averaged with the weights (``use_buffers``).
+    """
+    if not decay:
+        return None
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
 
 
 def _loop_settings(opts: TrainOptions, setup: _Setup) -> LoopSettings:

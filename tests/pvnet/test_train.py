@@ -115,9 +115,11 @@ def test_deterministic_runs_are_bit_identical(data: Path, tmp_path: Path) -> Non
     assert not all(torch.equal(sa[k], _state(c.out_dir)[k]) for k in sa)
 
 
-def test_resume_continues_from_the_saved_step(data: Path, tmp_path: Path, monkeypatch) -> None:
-    """Interrupted after a checkpoint at step 2, resumed: the same weights as one uninterrupted run."""
-    kw = {"deterministic": True, "checkpoint_every": 2, "overrides": {"steps": 4}}
+@pytest.mark.parametrize("ema", [0.0, 0.8])
+def test_resume_continues_from_the_saved_step(data: Path, tmp_path: Path, monkeypatch, ema: float) -> None:
+    """Interrupted after a checkpoint at step 2, resumed: the same weights as one uninterrupted run
+    (with a weight average: the same average and the same optimised weights)."""
+    kw = {"deterministic": True, "checkpoint_every": 2, "overrides": {"steps": 4, "ema_decay": ema}}
     whole = train(_opts(data, tmp_path / "whole", **kw))
 
     original = TrainingLoop._step
@@ -137,6 +139,13 @@ def test_resume_continues_from_the_saved_step(data: Path, tmp_path: Path, monkey
     assert [r["step"] for r in _log(tmp_path / "part")] == [1, 2, 3, 4]
     sw, sr = _state(whole.out_dir), _state(resumed.out_dir)
     assert all(torch.equal(sw[k], sr[k]) for k in sw)
+    tw, tr = (load_checkpoint(d).trained_state for d in (whole.out_dir, resumed.out_dir))
+    if ema:
+        assert all(torch.equal(tw[k], tr[k]) for k in tw)
+        # the average lags the optimised weights
+        assert any(not torch.equal(tw[k], sw[k]) for k in tw if tw[k].is_floating_point())
+    else:
+        assert tw is None and tr is None
     # resuming a finished run does nothing
     again = train(_opts(data, tmp_path / "part", resume=True, **kw))
     assert again.start_step == again.total_steps == 4
