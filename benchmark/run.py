@@ -248,7 +248,7 @@ def evaluate_protocols(
             continue
         all_rows += _evaluate_protocol(protocol, chosen, models, explicit, skipped, count=count, root=root, out=out,
                                        device=device, oracle=oracle, overlays=overlays, workers=workers,
-                                       backend=backend, rerender=rerender, filters=filters)
+                                       backend=backend, rerender=rerender, filters=filters, pipeline=pipeline)
     if not all_rows:
         raise PvbenchError("nothing was evaluated: " + ("; ".join(skipped) or "no protocol applies to the trained objects"))
     rows = pd.DataFrame(all_rows)
@@ -264,7 +264,7 @@ def evaluate_protocols(
 def _evaluate_protocol(protocol: Protocol, objects: list[str], models: list[_Model], explicit: bool,
                        skipped: list[str], *, count: int | None, root: Path, out: Path, device: str | None,
                        oracle: bool, overlays: int, workers: int, backend: str, rerender: bool,
-                       filters: tuple[str | None, tuple[str, ...]] = (None, ())) -> list[dict]:
+                       filters: tuple[str | None, tuple[str, ...]] = (None, ()), pipeline: str = "auto") -> list[dict]:
     """Rows of every chosen object under one protocol (``skipped`` gets what does not apply)."""
     from pvbench.benchmark.evaluate import evaluate
     from pvbench.dataset.reader import BopDataset

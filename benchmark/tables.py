@@ -30,6 +30,7 @@ import numpy as np
 import pandas as pd
 
 from pvbench.benchmark.metrics import accuracy_curve
+from pvbench.benchmark.seeds import PairedDifference, outcome_matrix, paired_difference, seed_bootstrap
 from pvbench.dataset.atomic import atomic_write_text
 from pvbench.objects import LINEMOD_IDS
 from pvbench.benchmark.figures import methods_in_order, overlay_folders, overlay_grid, plot_curves, plot_occlusion
@@ -105,11 +106,13 @@ def _objects(df: pd.DataFrame) -> list[str]:
 def _method_column(df: pd.DataFrame) -> pd.DataFrame:
     """``method``: the label evaluate wrote (the variant, ``variant/filter``,
     ``variant+strategy``), or for older rows the variant; the model folder
-    joins it when one label has several models per object."""
+    joins it when one label has several models per object *and training
+    seed* (models that differ only by seed pool under one label)."""
     df = df.copy()
     given = df["method"].astype(str) if "method" in df.columns else pd.Series("", index=df.index)
     label = given.where(given != "", df["variant"])
-    several = df.assign(_label=label).groupby(["_label", "object", "protocol"])["model"].nunique().max() > 1
+    seed = df["train_seed"].fillna(-1) if "train_seed" in df.columns else pd.Series(-1, index=df.index)
+    several = df.assign(_label=label, _seed=seed).groupby(["_label", "object", "protocol", "_seed"])["model"].nunique().max() > 1
     if several:
         legacy = given == ""
         label = label.where(~legacy, df["model"])
@@ -188,11 +191,11 @@ def accuracy_table(df: pd.DataFrame, protocol: str, ref_dataset: str | None, met
         row = [obj]
         for m in methods:
             s = sub[sub["method"] == m]
-            groups = [s[s["object"] == o][col].to_numpy() for o in (objects if obj == "mean" else [obj])]
-            cell = bootstrap_mean(groups, _seed(protocol, key, m, obj))
-            row.append(cell.text())
+            cell, sd, k = _accuracy_cell(s, col, objects if obj == "mean" else [obj], _seed(protocol, key, m, obj))
+            row.append(cell.text() + (f" sd {sd:.1f}" if k > 1 and np.isfinite(sd) else ""))
             long.append({"protocol": protocol, "metric": key, "object": obj, "method": m, "kind": "measured",
-                         "value": cell.value, "ci_lo": cell.lo, "ci_hi": cell.hi, "n": cell.n, "source": "pvbench"})
+                         "value": cell.value, "ci_lo": cell.lo, "ci_hi": cell.hi, "n": cell.n, "source": "pvbench",
+                         "seeds": k, "seed_sd": sd})
         for title, values in refs:
             v = values.get(obj) if obj != "mean" else None
             row.append("-" if v is None else f"{v:.2f}")
@@ -201,6 +204,10 @@ def accuracy_table(df: pd.DataFrame, protocol: str, ref_dataset: str | None, met
                              "value": v, "ci_lo": np.nan, "ci_hi": np.nan, "n": np.nan, "source": f"reported on real {ref_dataset}"})
         rows.append(row)
     notes = ["measured: % of targets passing, 95% bootstrap CI in brackets; 'mean' is the mean over objects."]
+    if any(r.get("seeds", 1) > 1 for r in long if r["kind"] == "measured"):
+        notes.append("a method trained with several seeds: the mean over seeds of the per-seed rate, a two-level "
+                     "bootstrap CI (seeds, then the same targets for every seed) and 'sd', the standard deviation "
+                     "of the per-seed rates.")
     if refs:
         notes.append(f"reported: the papers' own numbers on the real {ref_dataset} dataset, for reference only (not comparable data; no means are mixed).")
     notes += method_notes(sub, methods)
@@ -221,10 +228,32 @@ def method_notes(sub: pd.DataFrame, methods: list[str]) -> list[str]:
 _TARGET_KEYS = ["object", "scene_id", "im_id", "gt_id"]
 
 
+def _seeds_of(rows: pd.DataFrame) -> list:
+    return sorted(rows["train_seed"].fillna(-1).unique()) if "train_seed" in rows.columns else [-1]
+
+
+def _accuracy_cell(s: pd.DataFrame, col: str, objects: list[str], seed: int) -> tuple[Cell, float, int]:
+    """``(cell, seed sd in percent, seeds)`` of one method over ``objects``: the plain target bootstrap
+    with one seed, the two-level one with several."""
+    k = max([len(_seeds_of(s[s["object"] == o])) for o in objects if (s["object"] == o).any()] or [0])
+    if k <= 1:
+        return bootstrap_mean([s[s["object"] == o][col].to_numpy() for o in objects], seed), float("nan"), k
+    groups = [outcome_matrix(s[s["object"] == o], col)[0] for o in objects if (s["object"] == o).any()]
+    v, lo, hi, sd, n = seed_bootstrap(groups, seed, BOOTSTRAP)
+    return Cell(100 * v, 100 * lo, 100 * hi, n), 100 * sd, k
+
+
 def _paired_with_pvnet(sub: pd.DataFrame, method: str, col: str) -> tuple[pd.Series, pd.Series]:
-    """``col`` of ``method`` and of ``pvnet`` on the targets both were scored on, indexed by target."""
-    base = sub[sub["method"] == "pvnet"].set_index(_TARGET_KEYS)[col]
-    other = sub[sub["method"] == method].set_index(_TARGET_KEYS)[col]
+    """``col`` of ``method`` and of ``pvnet`` on the targets both were scored on, seed ``s`` against
+    seed ``s`` (both indexed by target and training seed)."""
+    keys = _TARGET_KEYS + ["_seed"]
+
+    def indexed(m: str) -> pd.Series:
+        rows = sub[sub["method"] == m]
+        seed = rows["train_seed"].fillna(-1) if "train_seed" in rows.columns else -1
+        return rows.assign(_seed=seed).set_index(keys)[col]
+
+    base, other = indexed("pvnet"), indexed(method)
     common = base.index.intersection(other.index)
     return other.loc[common], base.loc[common]
 
@@ -235,24 +264,64 @@ def paired_table(df: pd.DataFrame, protocol: str, metric: tuple[str, str, str]) 
     if "pvnet" not in set(sub["method"]):
         return None
     rows, long = [], []
+    base_rows = sub[sub["method"] == "pvnet"]
     for m in _methods(sub):
         if m in ("pvnet", "oracle"):
             continue
-        other, base = _paired_with_pvnet(sub, m, col)
-        common = other.index
+        mine = sub[sub["method"] == m]
         for obj in _objects(sub):
-            idx = [i for i in common if i[0] == obj]
-            if not idx:
+            a_rows, b_rows = mine[mine["object"] == obj], base_rows[base_rows["object"] == obj]
+            seeds = [x for x in _seeds_of(a_rows) if x in set(_seeds_of(b_rows))]
+            if not seeds:
                 continue
-            a, b = other.loc[idx].to_numpy(), base.loc[idx].to_numpy()
-            n10, n01, p = mcnemar(a, b)
-            rows.append([m, obj, str(len(idx)), str(n10), str(n01), f"{p:.3g}"])
-            long.append({"protocol": protocol, "metric": key, "method": m, "object": obj, "n": len(idx), "only_method": n10, "only_pvnet": n01, "p": p})
+            a, _, ta = outcome_matrix(a_rows, col, seeds)
+            b, _, tb = outcome_matrix(b_rows, col, seeds)
+            common = sorted(set(ta) & set(tb))
+            a = a[:, [ta.index(t) for t in common]]
+            b = b[:, [tb.index(t) for t in common]]
+            if not common:
+                continue
+            for i, sd in enumerate(seeds):
+                ok = np.isfinite(a[i]) & np.isfinite(b[i])
+                n10, n01, p = mcnemar(a[i][ok].astype(bool), b[i][ok].astype(bool))
+                d = paired_difference(a[i:i + 1], b[i:i + 1], _seed(protocol, key, m, obj, i))
+                rows.append([m, obj, _seed_text(sd), str(int(ok.sum())), str(n10), str(n01), _diff_text(d),
+                             f"{p:.3g}", f"{100 * d.mdd:.1f}"])
+                long.append({"protocol": protocol, "metric": key, "method": m, "object": obj, "seed": _seed_text(sd),
+                             "n": int(ok.sum()), "only_method": n10, "only_pvnet": n01, "diff": 100 * d.diff,
+                             "diff_lo": 100 * d.lo, "diff_hi": 100 * d.hi, "p": p, "test": "mcnemar", "mdd": 100 * d.mdd})
+            if len(seeds) > 1:
+                d = paired_difference(a, b, _seed(protocol, key, m, obj, "pooled"))
+                rows.append([m, obj, f"pooled ({len(seeds)})", str(d.n_targets), "-", "-", _diff_text(d),
+                             f"{d.p:.3g}", f"{100 * d.mdd:.1f}"])
+                long.append({"protocol": protocol, "metric": key, "method": m, "object": obj, "seed": "pooled",
+                             "n": d.n_targets, "only_method": np.nan, "only_pvnet": np.nan, "diff": 100 * d.diff,
+                             "diff_lo": 100 * d.lo, "diff_hi": 100 * d.hi, "p": d.p, "test": "two-level bootstrap",
+                             "mdd": 100 * d.mdd})
     if not rows:
         return None
-    header = ["method", "object", "paired targets", "passes only with method", "passes only with pvnet", "McNemar p"]
-    return Table(f"{protocol}-{key}-mcnemar", f"{protocol}: {label}, paired test against pvnet", header, rows,
-                 ["exact two-sided McNemar test on the same targets; p < 0.05: the difference is unlikely to be chance."], long)
+    if not any(r["seed"] == "pooled" for r in long):  # one seed per comparison: no seed column
+        rows = [r[:2] + r[3:] for r in rows]
+        long = [{k: v for k, v in r.items() if k != "seed"} for r in long]
+    header = ["method", "object"] + (["training seed"] if len(rows[0]) == 9 else []) + ["paired targets", "passes only with method", "passes only with pvnet",
+              "difference, points [95% CI]", "p", "detectable difference (points)"]
+    notes = ["seed by seed: exact two-sided McNemar test on the same targets (the method's seed s against pvnet's seed s); "
+             "p < 0.05: the difference is unlikely to be chance.",
+             "difference: the method's pass rate minus pvnet's, in percentage points, with a paired bootstrap CI over targets "
+             "(pooled rows: over seeds, then targets, with a two-sided bootstrap p).",
+             "detectable difference: 2.8 bootstrap standard errors of the difference, the true difference this design "
+             "(these targets and seeds) detects at the 5% level with 80% power; smaller differences cannot be claimed either way."]
+    return Table(f"{protocol}-{key}-mcnemar", f"{protocol}: {label}, paired test against pvnet", header, rows, notes, long)
+
+
+def _seed_text(seed) -> str:
+    return "-" if seed == -1 else str(int(seed))
+
+
+def _diff_text(d: PairedDifference) -> str:
+    if not np.isfinite(d.diff):
+        return "-"
+    return f"{100 * d.diff:+.1f} [{100 * d.lo:+.1f}, {100 * d.hi:+.1f}]"
 
 
 def _bootstrap_stat(x: np.ndarray, stat, seed: int, n_boot: int = BOOTSTRAP) -> tuple[float, float, float]:

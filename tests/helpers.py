@@ -87,3 +87,36 @@ def parse_bop19(path: Path):
     assert (df.groupby(["scene_id", "im_id"])["time"].nunique() == 1).all(), f"{path}: several times for one image"
     assert ((df["time"] > 0) | (df["time"] == -1)).all(), path
     return df
+
+
+def fake_results(seed: int = 0):
+    """A results table of the oracle and three variants on two objects and protocols (one seed each)."""
+    import numpy as np
+    import pandas as pd
+
+    from pvbench import __version__
+    from pvbench.benchmark.results import RESULTS_FORMAT
+
+    rng = np.random.default_rng(seed)
+    rows = []
+    for protocol in ("lm", "lmo"):
+        for variant, skill in (("oracle", 1.0), ("pvnet", 0.5), ("pvnet-vc", 0.6), ("cos-pvnet", 0.7)):
+            for obj, obj_id in (("cat", 6), ("duck", 9)):
+                for im in range(30):
+                    occ = 0.0 if protocol == "lm" else rng.uniform(0.2, 0.7)
+                    ok = variant == "oracle" or rng.random() < skill * (1 - occ / 2)
+                    err = 0.001 if ok else 0.05
+                    rows.append({
+                        "results_format": RESULTS_FORMAT, "pvbench_version": __version__, "variant": variant,
+                        "model": f"{variant}-{obj}", "object": obj, "obj_id": obj_id, "protocol": protocol,
+                        "scene_id": 0, "im_id": im, "gt_id": 0, "symmetric": False, "diameter_m": 0.1, "occlusion": occ,
+                        "pose_found": True, "reason": "", "add_m": err, "adds_m": err, "addss_m": err, "proj_px": 1.0 if ok else 9.0,
+                        "re_deg": 1.0, "te_m": 0.01, "kp_err_px": 0.5, "mask_iou": 0.9, "add_pass": ok, "proj_pass": ok,
+                        "cm5deg_pass": ok, "net_ms": 50.0, "vote_ms": 2.0, "pnp_ms": 0.5, "other_ms": 1.0, "device": "cpu",
+                        "reference": {"lm": "LINEMOD", "lmo": "LM-O"}[protocol],
+                        "R_est": "1 0 0 0 1 0 0 0 1", "t_est_m": "0.01 -0.02 0.7", "time_s": 0.0535,
+                        "pose_accepted": True, "filter": {"oracle": "", "pvnet": "plain"}.get(variant, variant),
+                        "method": variant,
+                        "train_seed": None if variant == "oracle" else 0, "model_notes": "",
+                    })
+    return pd.DataFrame(rows)

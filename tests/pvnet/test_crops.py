@@ -156,7 +156,6 @@ class _Pose:
 
 
 def test_crop_placement_uses_the_centre_keypoint_and_the_first_pose_depth() -> None:
-    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
     from pvbench.geometry.camera import Camera
 
     cam = Camera(500.0, 500.0, 320.0, 240.0, 640, 480)
