@@ -69,7 +69,7 @@ class PretrainConfig:
 
     width: float = 0.5
     crop: CropSpec = CropSpec()
-    steps: int = 12000
+    steps: int = 9000
     batch_size: int = 16
     lr: float = 1e-3
     warmup_steps: int = 100

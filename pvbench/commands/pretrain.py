@@ -1,8 +1,12 @@
 """``pvbench pretrain``: pretrain the shared encoder on pvbench's own renders.
 
 With no ``--data`` it renders the pretraining set first (every bundled object,
-occlusion 0 to 0.6, seed 500, in the workspace), so one command reproduces the
-packaged encoder. See :mod:`pvbench.pvnet.pretrain`.
+occlusion 0 to 0.6, seed 500, 522 images, in the workspace), so one command
+reproduces the packaged encoder (``assets/encoders/geometry-w0.5.pt``)::
+
+    pvbench pretrain --out assets/encoders/geometry-w0.5.pt
+
+See :mod:`pvbench.pvnet.pretrain`.
 """
 
 from __future__ import annotations
@@ -13,7 +17,9 @@ from pathlib import Path
 from pvbench.errors import PvbenchError
 
 DATA_SEED = 500
-DATA_COUNT = 900
+#: Images of the default pretraining set (each image has its own seed, so any
+#: count is a prefix of a larger set): the packaged encoder's.
+DATA_COUNT = 522
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default="train", help="split of --data (train)")
     parser.add_argument("--out", type=Path, help="encoder file to write (default: <workspace>/encoders/geometry-w<width>.pt)")
     parser.add_argument("--width", type=float, default=0.5, help="encoder width (0.5, the cpu profile's)")
-    parser.add_argument("--steps", type=int, default=12000, help="optimiser steps (12000)")
+    parser.add_argument("--steps", type=int, default=9000, help="optimiser steps (9000)")
     parser.add_argument("--batch-size", type=int, default=16, help="crops per step (16)")
     parser.add_argument("--crop", type=int, default=96, help="crop side in pixels (96)")
     parser.add_argument("--object-fraction", type=float, default=0.6, help="object diameter / crop side (0.6)")

@@ -268,3 +268,15 @@ def test_train_starts_from_the_encoder(duck_root, tmp_path) -> None:
     meta = json.loads((out / "model.json").read_text())
     assert meta["encoder"] == str(enc)
     assert res is not None
+
+
+def test_pretrain_command(duck_root, tmp_path, capsys) -> None:
+    from pvbench.cli import main
+
+    out = tmp_path / "enc.pt"
+    assert main(["pretrain", "--data", str(duck_root), "--steps", "2", "--batch-size", "2", "--width", "0.25",
+                 "--crop", "32", "--out", str(out)]) == 0
+    state = torch.load(out, weights_only=True)
+    assert state["format"] == 1 and json.loads(state["meta"])["config"]["steps"] == 2
+    assert main(["pretrain", "--data", str(duck_root), "--steps", "0", "--out", str(out)]) != 0
+    assert "--steps and --batch-size must be positive" in capsys.readouterr().err
