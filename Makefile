@@ -4,7 +4,7 @@ STAMP := $(VENV)/.installed
 TEST_STAMP := $(VENV)/.installed-test
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup demo test clean models
+.PHONY: setup demo test clean models encoder
 
 $(STAMP): pyproject.toml scripts/setup.sh
 	VENV=$(VENV) bash scripts/setup.sh
@@ -26,6 +26,10 @@ test: $(TEST_STAMP)
 ## regenerate the bundled models (byte-identical)
 models: $(STAMP)
 	$(VENV)/bin/python -m pvbench.assets.build_models
+
+## regenerate the packaged pretrained encoder (renders 522 images, then about 30 minutes on 2 cores)
+encoder: $(STAMP)
+	$(VENV)/bin/pvbench pretrain --out assets/encoders/geometry-w0.5.pt
 
 clean:
 	rm -rf $(VENV) workspace .pytest_cache

@@ -112,7 +112,7 @@ class TrainingLoop:
             outputs = self.model(image)
         outputs = {k: v.float() for k, v in outputs.items()}
         weights = e_weight_at(s.loss_weights, s.profile, step, s.total_steps)
-        terms = total_loss(s.variant, outputs, labels, weights, **s.loss_options)
+        terms = total_loss(s.variant, outputs, labels, weights, vector_beta=s.profile.vector_beta, **s.loss_options)
         loss = terms["total"]
         if not torch.isfinite(loss):
             raise PvbenchError(f"the loss is not finite at step {step + 1} ({float(loss)}); try a lower --lr")

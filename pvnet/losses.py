@@ -383,6 +383,7 @@ def total_loss(
     outputs: Mapping[str, Tensor],
     batch: Mapping[str, Tensor],
     weights: LossWeights | Mapping[str, float] | None = None,
+    vector_beta: float = 1.0,
     **options: Any,
 ) -> dict[str, Tensor]:
     """``l_vec L_vec + l_sem L_sem [+ l_e L_e]`` for a registered variant.
@@ -395,6 +396,7 @@ def total_loss(
             vectors (zero outside the object), ``keypoints_2d`` ``(B, K, 2)``
             (``(B, C, K, 2)`` for ``C > 1``) in input pixels; see :func:`split_objects`.
         weights: :class:`LossWeights` or a mapping with ``l_vec``, ``l_sem``, ``l_e``.
+        vector_beta: the vector loss's smooth-L1 transition (1: PVNet's).
         **options: passed to the extra loss (``u_d`` for ``pvnet-vc``,
             ``norm`` for ``cos-pvnet``).
 
@@ -407,7 +409,7 @@ def total_loss(
     _check_batch(outputs, batch)
     single_out, single_batch = split_objects(outputs, batch)
     terms = {
-        "vec": vector_loss(single_out["vertex"], single_batch["vertex"], single_batch["mask"]),
+        "vec": vector_loss(single_out["vertex"], single_batch["vertex"], single_batch["mask"], beta=vector_beta),
         "sem": seg_loss(outputs["seg"], batch["mask"]),
     }
     total = w.l_vec * terms["vec"] + w.l_sem * terms["sem"]

@@ -127,6 +127,8 @@ class Predictor:
         pipeline: ``"auto"`` (a model trained on object-centric crops runs in
             two stages, any other on the whole image), ``"two-stage"`` or
             ``"full"`` (one pass over the whole image at the model's input scale).
+        second_passes: crops per object in two-stage mode, each placed by the
+            previous pass (1: the first pass places the only crop).
 
     Two stages (:mod:`pvbench.pvnet.crops`): the first pass runs on the whole
     image at the model's input scale and votes with the main filter; each
@@ -140,7 +142,7 @@ class Predictor:
     def __init__(self, checkpoint: str | Path, device: str | None = None, models: ModelSet | None = None,
                  voting: VotingConfig = VotingConfig(), pnp: PnPConfig = PnPConfig(),
                  method: str = "uncertainty", seed: int = 0, pixel_filter: str | None = None,
-                 also_filters: tuple[str, ...] = (), pipeline: str = "auto"):
+                 also_filters: tuple[str, ...] = (), pipeline: str = "auto", second_passes: int = 1):
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.model, self.meta = load_model(checkpoint, device=self.device)
         self.checkpoint = Path(checkpoint)
@@ -162,6 +164,9 @@ class Predictor:
         #: the crop of the second pass, or None for one whole-image pass
         self.crop = CropSpec.from_dict(crop) if crop and pipeline != "full" else None
         self.pipeline = "two-stage" if self.crop is not None else "full"
+        if not isinstance(second_passes, int) or second_passes < 1:
+            raise PvbenchError(f"second_passes must be a positive integer, got {second_passes!r}")
+        self.second_passes = second_passes
         self.models = models or _training_models(self.meta)
         k = self.meta.num_keypoints
         self.keypoints_3d = {}
@@ -214,7 +219,9 @@ class Predictor:
                        np.array([prep.original_hw[1] / prep.input_hw[1], prep.original_hw[0] / prep.input_hw[0]]),
                        None) for c in range(self.meta.num_classes)]
         if self.crop is not None:
-            views = [self._second_pass(rgb, camera, c, view, shared) for c, view in enumerate(views)]
+            for _ in range(self.second_passes):  # each pass is placed by the previous one
+                views = [view if view.failed else self._second_pass(rgb, camera, c, view, shared)
+                         for c, view in enumerate(views)]
         return {f.name: self._poses(views, camera, f, shared) for f in (filters or self.filters)}
 
     def _vote_and_solve(self, view: _View, obj_id: int, camera: Camera, flt):
@@ -239,7 +246,7 @@ class Predictor:
         ref = self.meta.objects[c]
         mask, votes, kps, _, pose, _ = self._vote_and_solve(first, ref.id, camera, self.filter)
         place = _crop_placement(mask.cpu().numpy(), votes.valid.cpu().numpy(), kps, pose, camera,
-                                self.diameters[ref.id], first.scale)
+                                self.diameters[ref.id], first.scale, first.to_original)
         tb = time.perf_counter()
         shared["first_pass_voting"] = shared.get("first_pass_voting", 0.0) + 1000 * (tb - ta)
         if place is None:
@@ -311,12 +318,14 @@ def _numpy(points) -> np.ndarray:
 
 
 def _crop_placement(mask: np.ndarray, valid: np.ndarray, keypoints: np.ndarray, pose, camera: Camera,
-                    diameter: float, scale: np.ndarray) -> tuple[np.ndarray, float] | None:
+                    diameter: float, scale: np.ndarray, to_original=None) -> tuple[np.ndarray, float] | None:
     """``(centre, projected diameter)`` in image pixels from a first pass, or None without an object pixel.
 
     Centre: the voted centre keypoint (row 0) when it has an estimate, else the
     mask's centroid. Diameter: from the first pose's depth when there is a pose
     in front of the camera, else 1.1 x the larger side of the mask's box.
+    ``scale``: image pixels per mask pixel; ``to_original``: mask pixels ->
+    image pixels (default: the whole-image map at ``scale``).
     """
     ys, xs = np.nonzero(mask)
     if len(xs) == 0:
@@ -324,7 +333,8 @@ def _crop_placement(mask: np.ndarray, valid: np.ndarray, keypoints: np.ndarray, 
     if valid[0] and np.all(np.isfinite(keypoints[0])):
         centre = keypoints[0]
     else:
-        centre = np.array([(xs.mean() + 0.5) * scale[0] - 0.5, (ys.mean() + 0.5) * scale[1] - 0.5])
+        c = np.array([[xs.mean(), ys.mean()]])
+        centre = (to_original(c) if to_original is not None else (c + 0.5) * scale - 0.5)[0]
     if pose.t is not None and np.isfinite(pose.t[2]) and pose.t[2] > 0:
         extent = projected_diameter(camera.K, diameter, float(pose.t[2]))
     else:

@@ -134,6 +134,8 @@ class Profile:
             renders, :mod:`pvbench.pvnet.pretrain`) or a file.
         ema_decay: keep an exponential moving average of the weights (and BN
             statistics) with this decay per step and use it as the model (0: none).
+        vector_beta: the smooth-L1 transition point of the vector loss (1:
+            PVNet's, where nearly every error is in the quadratic part).
         source: where the settings come from.
     """
 
@@ -164,6 +166,7 @@ class Profile:
     object_fraction: float = 0.6
     encoder: str = ""
     ema_decay: float = 0.0
+    vector_beta: float = 1.0
     source: str = ""
 
     def __post_init__(self) -> None:
@@ -206,6 +209,8 @@ class Profile:
             CropSpec(self.object_crop, self.object_fraction)  # validates both
             if tuple(int(c) for c in self.crop) != (self.object_crop, self.object_crop):
                 raise self._fail(f"object-centric crops are {self.object_crop}x{self.object_crop}; crop must match, got {self.crop!r}")
+        if not self.vector_beta > 0:
+            raise self._fail(f"vector_beta must be positive, got {self.vector_beta!r}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise self._fail(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
         if self.num_workers < 0 or self.warmup_steps < 0 or self.checkpoint_every < 0:

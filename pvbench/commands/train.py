@@ -63,6 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--object-crop", type=int, metavar="SIDE",
                    help="train on object-centric SIDExSIDE crops and predict in two stages (0: off)")
     g.add_argument("--object-fraction", type=float, help="object diameter / crop side of --object-crop (0.6)")
+    g.add_argument("--vector-beta", type=float, help="smooth-L1 transition of the vector loss (1: PVNet's)")
     g.add_argument("--ema", type=float, metavar="DECAY", help="use an exponential moving average of the weights (0: off)")
     g.add_argument("--lr-schedule", choices=("step", "cosine", "constant"))
     g.add_argument("--amp", choices=("none", "bf16", "auto"),
@@ -136,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
         "epochs": args.epochs, "steps": args.steps, "batch_size": args.batch_size, "lr": args.lr,
         "width": args.width, "input_scale": args.input_scale, "crop": args.crop,
         "lr_schedule": args.lr_schedule, "amp": args.amp,
-        "object_crop": args.object_crop, "object_fraction": args.object_fraction, "ema_decay": args.ema,
+        "object_crop": args.object_crop, "object_fraction": args.object_fraction, "ema_decay": args.ema, "vector_beta": args.vector_beta,
         "encoder": None if args.encoder is None else ("" if args.encoder == "none" else args.encoder),
     }
     if args.object_crop and args.crop is None:

@@ -283,3 +283,18 @@ def test_total_loss_rejects_bad_input() -> None:
         total_loss("pvnet", outputs, batch, u_d=1.0)
     with pytest.raises(PvbenchError, match="known variants"):
         total_loss("nope", outputs, batch)
+
+
+def test_vector_beta_is_the_smooth_l1_transition() -> None:
+    pred, gt = _rand(B, 2 * K, H, W, seed=3), _rand(B, 2 * K, H, W, seed=4)
+    total, n = 0.0, 0
+    for i in range(H):
+        for j in range(W):
+            if MASK[0, i, j]:
+                n += 1
+                for d in (pred[0, :, i, j] - gt[0, :, i, j]).tolist():
+                    total += 0.5 * d * d / 0.1 if abs(d) < 0.1 else abs(d) - 0.05
+    assert vector_loss(pred, gt, MASK, beta=0.1).item() == pytest.approx(total / n, rel=1e-12)
+    outputs, batch = _outputs_and_batch("pvnet")
+    assert total_loss("pvnet", outputs, batch, vector_beta=0.1)["vec"].item() == pytest.approx(
+        vector_loss(outputs["vertex"], batch["vertex"], MASK, beta=0.1).item(), rel=1e-12)
