@@ -152,10 +152,12 @@ def measure_forward(variant: str, hw: tuple[int, int], device, reps: int, bf16: 
 def measure_data(profile, root: Path, passes: int = 2) -> float:
     """Samples/s of the data pipeline at the profile's settings (decoding excluded when it caches)."""
     from pvbench.dataset.reader import BopDataset
+    from pvbench.pvnet.crops import CropSpec
     from pvbench.pvnet.data import InputSpec, PoseDataset
 
+    crop = CropSpec(profile.object_crop, profile.object_fraction) if profile.object_crop else None
     ds = PoseDataset(BopDataset(root, "train"), [9], InputSpec(profile.input_scale), profile.crop, profile.augment,
-                     cache=profile.cache_images, with_vertex=False)
+                     cache=profile.cache_images, with_vertex=False, object_crop=crop)
     for i in range(len(ds)):  # warm-up (and fill the cache)
         ds[i]
     t = time.perf_counter()

@@ -28,6 +28,8 @@ TRAIN_COUNT=${TRAIN_COUNT:-1600}
 TEST_COUNT=${TEST_COUNT:-60}
 VC_STEPS=${VC_STEPS:-1500}
 PROFILE=${PROFILE:-cpu}   # tiny: a smoke run of the script itself
+# the headline figures (pvbench tables --headline): docs/results.csv for the real run
+if [ "$PROFILE" = cpu ]; then HEADLINE=${HEADLINE:-docs/results.csv}; else HEADLINE=${HEADLINE:-$PVBENCH_WORKSPACE/results/headline-copy.csv}; fi
 MODELS="$PVBENCH_WORKSPACE/models"
 start=$(date +%s)
 log() { echo "== $(date -u +%T) ($(( ($(date +%s) - start) / 60 )) min) $*"; }
@@ -59,7 +61,7 @@ for part in ${PARTS//,/ }; do
   train "$MODELS/cos-pvnet-$obj-$PROFILE$sfx" --variant cos-pvnet "${common[@]}"
   log "$obj: evaluate every model of it on every protocol ($TEST_COUNT images each)"
   "$PV" evaluate --objects "$obj" --count "$TEST_COUNT" --rerender
-  "$PV" tables --quiet
+  "$PV" tables --quiet --headline "$HEADLINE"
   log "$part done"
 done
 log "total"

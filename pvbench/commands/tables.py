@@ -14,12 +14,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--results", type=Path, help="results CSV (default: $PVBENCH_WORKSPACE/results/results.csv)")
     parser.add_argument("--out", type=Path, help="output folder (default: the results file's folder)")
     parser.add_argument("--quiet", action="store_true", help="do not print the main tables")
+    parser.add_argument("--headline", type=Path, metavar="CSV",
+                        help="also write the headline figures (headline.csv) to this file, e.g. docs/results.csv")
 
 
 def run(args: argparse.Namespace) -> int:
     from pvbench.benchmark.tables import write_tables
 
     summary = write_tables(args.results, args.out)
+    if args.headline is not None:
+        from pvbench.benchmark.tables import HEADLINE_FILE
+        from pvbench.dataset.atomic import atomic_write_bytes
+
+        atomic_write_bytes(args.headline, (summary.out / HEADLINE_FILE).read_bytes())
+        print(f"headline figures -> {args.headline}")
     if not args.quiet:
         print(summary.main_tables())
     print(summary.report())

@@ -88,3 +88,13 @@ def test_two_models_with_the_same_seed_keep_their_model_names(tmp_path) -> None:
     build(read_results(tmp_path / "results.csv"), tmp_path / "out", {"lm": "LINEMOD", "lmo": "LM-O"}, None)
     head = pd.read_csv(tmp_path / "out" / "headline.csv")
     assert any(m.startswith("pvnet@") for m in head["method"])
+
+
+def test_tables_command_writes_the_headline_file(tmp_path, capsys) -> None:
+    from pvbench.cli import main
+
+    write_results(tmp_path / "results.csv", seeded_results(2))
+    target = tmp_path / "docs" / "results.csv"
+    assert main(["tables", "--results", str(tmp_path / "results.csv"), "--quiet", "--headline", str(target)]) == 0
+    assert target.read_bytes() == (tmp_path / "headline.csv").read_bytes()
+    assert "headline figures ->" in capsys.readouterr().out
