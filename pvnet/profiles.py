@@ -5,13 +5,13 @@ can be overridden for one run (``--epochs``, ``--steps``, ``--batch-size``,
 ``--lr``, ``--width`` ...), and a variant sets its own fields per profile (its
 registry entry's ``profiles``, applied by :meth:`Profile.for_variant`).
 
-========= ======= ======= ===== ===== ======================= ============== ============
-profile   scale   crop    width batch length                  lr (Adam)      schedule
-========= ======= ======= ===== ===== ======================= ============== ============
-``tiny``  0.25    64x64   0.25  8     200 steps               5e-3           warm-up 10, cosine
-``cpu``   0.5     96x96   0.5   16    7500 steps              2e-3           warm-up 50, cosine
-``paper`` 1.0     480x640 1.0   32/20 200/100 epochs          1e-3           x0.5 / 20 epochs
-========= ======= ======= ===== ===== ======================= ============== ============
+========= ========================= ===== ===== =========== =========== ==================
+profile   input                     width batch length      lr (Adam)   schedule
+========= ========================= ===== ===== =========== =========== ==================
+``tiny``  64x64 crops at scale 0.25 0.25  8     200 steps   5e-3        warm-up 10, cosine
+``cpu``   96x96 object-centric      0.5   16    10000 steps 1e-3        warm-up 50, cosine
+``paper`` 480x640 (whole image)     1.0   32/20 200/100 ep. 1e-3        x0.5 / 20 epochs
+========= ========================= ===== ===== =========== =========== ==================
 
 ``paper`` follows the papers: full width, full 640x480 images (the crop *is*
 the image, so only rotation / rescale / translation change it); batch 32 and
@@ -26,15 +26,24 @@ Neither paper uses weight decay or mixed precision; ``--amp bf16`` is available.
 ``tiny`` and ``cpu`` are ours: a fixed number of steps, not epochs, so their
 time does not grow with the dataset, and bf16 autocast where the CPU computes
 it natively (``amp="auto"``: AVX512-BF16 / AMX, about 2x faster training than
-fp32 here; fp32 elsewhere). ``tiny`` is the CI run (seconds per variant).
-``cpu`` is a real run, the same steps for every variant so they compare:
-about 67 images/s for ``pvnet`` (24 min) and 72 for ``cos-pvnet`` (22 min)
-on these 2 cores (docs/results.md). With so few steps a short linear warm-up and a cosine decay
-to 2% of the initial lr replace the papers' step schedule, which assumes
-100-200 epochs, and the initial lr is higher (2e-3; ``tiny`` 5e-3): at 1e-3
-the segmentation of a 1,500-step run stayed too weak to survive evaluation.
-``cpu`` uses scale 0.5 rather than 0.25: LINEMOD-sized objects (~90 px at
-640x480) would be ~22 px at 0.25, under three cells of the stride-8 features.
+fp32 here; fp32 elsewhere). ``tiny`` is the CI run (seconds per variant), on
+crops of the image at scale 0.25. ``cpu`` is the recipe found by the
+ablations of docs/results.md for a real run on a 2-core CPU, the same for
+every variant so that they compare:
+
+* object-centric 96x96 crops (``object_crop``; the object's projected
+  diameter spans 0.6 of the crop) and two-stage prediction
+  (:mod:`pvbench.pvnet.crops`): every input pixel is the object or its
+  surroundings, at one scale whatever the distance;
+* the encoder starts from ``geometry``, pretrained once on pvbench's own
+  renders (:mod:`pvbench.pvnet.pretrain`; the papers start from ImageNet
+  weights, which cannot be had offline): without it the same 3,000 steps
+  pass the 2D-projection test for 15% of ``lm`` targets instead of 57.5%;
+* Adam at 1e-3 (at 2e-3 the keypoint error was higher), a 50-step
+  warm-up and a cosine decay to 2% of it, 10,000 steps of batch 16;
+* the vector loss's smooth-L1 transition at 0.1 (``vector_beta``; PVNet's
+  is 1, where nearly all errors are quadratic and the few large ones near
+  the keypoints dominate), which lowered the keypoint error at equal steps.
 
 Crops much smaller than the paper's images change two things, set per profile:
 CoS-PVNet's weight self-learning dilations (set by the variant,
@@ -282,10 +291,11 @@ register_profile(Profile(
 ))
 register_profile(Profile(
     name="cpu",
-    description="a real CPU run: 18-27 minutes per variant on 2 cores",
-    input_scale=0.5, crop=(96, 96), width=0.5, batch_size=16, epochs=None, steps=7500,
-    lr=2e-3, lr_schedule="cosine", warmup_steps=50, checkpoint_every=500, amp="auto",
-    source="ours (papers' augmentation and optimiser)",
+    description="a real CPU run: object-centric crops, the pretrained encoder, 10,000 steps (at most 30 minutes on 2 cores)",
+    input_scale=0.5, crop=(96, 96), width=0.5, batch_size=16, epochs=None, steps=10000,
+    lr=1e-3, lr_schedule="cosine", warmup_steps=50, checkpoint_every=500, amp="auto",
+    object_crop=96, object_fraction=0.6, encoder="geometry", vector_beta=0.1,
+    source="ours (recipe of docs/results.md; papers' augmentation, optimiser and network)",
 ))
 register_profile(Profile(
     name="paper",

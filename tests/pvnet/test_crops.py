@@ -280,3 +280,14 @@ def test_pretrain_command(duck_root, tmp_path, capsys) -> None:
     assert state["format"] == 1 and json.loads(state["meta"])["config"]["steps"] == 2
     assert main(["pretrain", "--data", str(duck_root), "--steps", "0", "--out", str(out)]) != 0
     assert "--steps and --batch-size must be positive" in capsys.readouterr().err
+
+
+def test_the_packaged_encoder_fits_every_variant_of_the_cpu_profile() -> None:
+    cpu = get_profile("cpu")
+    assert cpu.encoder == "geometry" and cpu.object_crop == 96
+    rec = encoder_record(cpu.encoder)
+    assert Path(rec["path"]).stat().st_size < 10 * 2**20  # ships as a package asset
+    for variant in ("pvnet", "pvnet-vc", "cos-pvnet"):
+        model = create_model(variant, width=cpu.width, num_keypoints=9)
+        meta = load_encoder(model.encoder, Path(rec["path"]))
+        assert meta["config"]["width"] == cpu.width and len(meta["objects"]) == 8
