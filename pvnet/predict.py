@@ -128,21 +128,25 @@ class Predictor:
             two stages, any other on the whole image), ``"two-stage"`` or
             ``"full"`` (one pass over the whole image at the model's input scale).
         second_passes: crops per object in two-stage mode, each placed by the
-            previous pass (1: the first pass places the only crop).
+            previous pass (1: the first pass places the only crop; the
+            default 2 re-centres it on the first crop's pose, which lowered
+            the keypoint error and doubled ADD on the recipe's probe, see
+            docs/results.md).
 
     Two stages (:mod:`pvbench.pvnet.crops`): the first pass runs on the whole
     image at the model's input scale and votes with the main filter; each
     object's centre (its voted centre keypoint, else the centroid of its mask)
     and projected diameter (from the first pose's depth, else 1.1 x the larger
-    side of its mask's box) place a crop at the training scale, and the second
-    pass on that crop gives the keypoints, the pose and the mask (warped back
-    into the image). Every filter votes on the same second-pass outputs.
+    side of its mask's box) place a crop at the training scale; a pass on that
+    crop places the next one the same way (``second_passes``), and the last
+    gives the keypoints, the pose and the mask (warped back into the image).
+    Every filter votes on the same last-pass outputs.
     """
 
     def __init__(self, checkpoint: str | Path, device: str | None = None, models: ModelSet | None = None,
                  voting: VotingConfig = VotingConfig(), pnp: PnPConfig = PnPConfig(),
                  method: str = "uncertainty", seed: int = 0, pixel_filter: str | None = None,
-                 also_filters: tuple[str, ...] = (), pipeline: str = "auto", second_passes: int = 1):
+                 also_filters: tuple[str, ...] = (), pipeline: str = "auto", second_passes: int = 2):
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.model, self.meta = load_model(checkpoint, device=self.device)
         self.checkpoint = Path(checkpoint)

@@ -25,7 +25,7 @@ def main() -> None:
     ap.add_argument("--pipeline", default="auto")
     ap.add_argument("--filter", default=None)
     ap.add_argument("--gt-crop", action="store_true", help="place the second pass's crop from the ground truth (its ceiling)")
-    ap.add_argument("--passes", type=int, default=1, help="second passes (each re-centred on the previous pose)")
+    ap.add_argument("--passes", type=int, default=2, help="crop passes (each re-centred on the previous pose; 2: the default)")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--split", default="test", help="split of the sets (train: a training set, to measure over-fitting)")
     ap.add_argument("--min-visib", type=float, default=0.0, help="only targets at least this visible")
