@@ -42,6 +42,7 @@ from pvbench.dataset.reader import BopDataset
 from pvbench.errors import PvbenchError
 
 from .crops import CropSpec, crop_affine, projected_diameter, warp_image, warp_labels
+from .augment import AugmentConfig, _photometric
 from .data import IMAGENET_MEAN, IMAGENET_STD
 from .decoder import PVNetDecoder, pvnet_bottleneck
 from .resnet import ResNet18Encoder, scaled_channels
@@ -59,6 +60,7 @@ __all__ = [
 ]
 
 ENCODER_FORMAT = 1
+_PHOTOMETRY = AugmentConfig()
 #: Encoders shipped with the package, by name (``Profile.encoder``).
 PACKAGED_ENCODERS = {"geometry": "encoders/geometry-w0.5.pt"}
 
@@ -167,12 +169,7 @@ class PretextData:
         m, s = crop_affine(centre, extent, c.crop, rng.uniform(*c.scale_jitter), rng.uniform(-c.rotation_deg, c.rotation_deg),
                            rng.uniform(-c.shift_fraction * S, c.shift_fraction * S, 2))
         x = warp_image(rgb, m, s, S, tuple(self.mean.tolist()))
-        if rng.random() < 0.5:
-            import cv2
-
-            x = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(0.3, 1.0)))
-        mu = x.mean()
-        x = np.clip(((x - mu) * rng.uniform(0.9, 1.1) + mu) * rng.uniform(0.9, 1.1), 0, 255)
+        x = _photometric(x, _PHOTOMETRY, rng)  # the training augmentation's blur and colour jitter
         lab = warp_labels(cls, m, S)
         d = warp_labels(depth, m, S)
         xyz = warp_labels(coords.astype(np.float32), m, S)
