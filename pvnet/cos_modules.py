@@ -97,4 +97,5 @@ class GlobalAttention(nn.Module):
         """``(B, C, H, W)`` -> ``(B, C, H, W)``."""
         g = self.context(x).mean(dim=(2, 3))  # (B, C)
         w = self.mlp(g)[:, :, None, None]  # (B, C, 1, 1)
-        return torch.relu(x * w + x)
+        # X * W + X as X * (W + 1): one pass over the full-resolution map, not two
+        return torch.relu(x * (w + 1.0))

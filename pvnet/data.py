@@ -296,10 +296,10 @@ def vector_field(mask: Tensor, keypoints_2d: Tensor) -> Tensor:
     kp = keypoints_2d.to(device=mask.device, dtype=dtype)
     dx = kp[..., :, 0, None, None] - xs  # (..., K, H, W)
     dy = kp[..., :, 1, None, None] - ys
-    norm = torch.sqrt(dx * dx + dy * dy)
-    inv = torch.where(norm > 0, 1.0 / norm.clamp_min(1e-12), torch.zeros_like(norm))
-    m = mask.to(dtype).unsqueeze(-3)  # (..., 1, H, W)
-    field = torch.stack([dx * inv * m, dy * inv * m], dim=-3)  # (..., K, 2, H, W)
+    # at p = k, dx = dy = 0 and the clamped inverse gives the zero vector
+    scale = torch.sqrt(dx * dx + dy * dy).clamp_min_(1e-12).reciprocal_()
+    scale *= mask.to(dtype).unsqueeze(-3)  # (..., K, H, W): 1 / |k - p| on the mask, 0 elsewhere
+    field = torch.stack([dx * scale, dy * scale], dim=-3)  # (..., K, 2, H, W)
     return field.flatten(-4, -3)
 
 
@@ -489,13 +489,20 @@ class PoseDataset(Dataset):
             self._cache[index] = out
         return out
 
-    def rng(self, index: int) -> np.random.Generator:
-        """The generator of sample ``index`` in the current epoch."""
-        return np.random.default_rng(np.random.SeedSequence([self.seed, self.epoch, int(index)]))
+    def rng(self, index: int, epoch: int | None = None) -> np.random.Generator:
+        """The generator of sample ``index`` in ``epoch`` (default: the current epoch)."""
+        epoch = self.epoch if epoch is None else int(epoch)
+        return np.random.default_rng(np.random.SeedSequence([self.seed, epoch, int(index)]))
 
-    def __getitem__(self, index: int) -> dict[str, Tensor]:
+    def __getitem__(self, key: int | tuple[int, int]) -> dict[str, Tensor]:
+        """Sample ``key``: an index (drawn for the current epoch) or ``(epoch, index)``.
+
+        The pair lets a data-loading worker, which holds its own copy of the
+        dataset, draw any epoch's augmentation without :meth:`set_epoch`.
+        """
+        epoch, index = (int(key[0]), int(key[1])) if isinstance(key, tuple) else (None, int(key))
         rgb, labels, kps, extents = self._decoded(index)
-        rng = self.rng(index)
+        rng = self.rng(index, epoch)
         present = [c for c, g in enumerate(self.items[index].gt_ids) if g >= 0]
         anchor = present[int(rng.integers(len(present)))] if len(present) > 1 else present[0]
         if self.object_crop is not None:

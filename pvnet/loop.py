@@ -84,6 +84,34 @@ class LoopSettings:
 
 
 
+class StepBatches:
+    """The batches of optimiser steps ``start`` to ``total`` (a ``batch_sampler``).
+
+    Step ``t`` is batch ``t % steps_per_epoch`` of epoch ``t // steps_per_epoch``
+    (:func:`~pvbench.pvnet.determinism.epoch_batches`), so a resumed run sees the
+    batches it would have seen. Each batch is a list of ``(epoch, index)`` keys
+    (see :meth:`PoseDataset.__getitem__`): the draws do not depend on which
+    process loads them or when.
+    """
+
+    def __init__(self, n: int, batch_size: int, seed: int, steps_per_epoch: int, start: int, total: int) -> None:
+        self.n, self.batch_size, self.seed = n, batch_size, seed
+        self.steps_per_epoch, self.start, self.total = steps_per_epoch, start, total
+
+    def __len__(self) -> int:
+        return max(0, self.total - self.start)
+
+    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
+        step = self.start
+        while step < self.total:
+            epoch, offset = divmod(step, self.steps_per_epoch)
+            for batch in epoch_batches(self.n, self.batch_size, self.seed, epoch)[offset:]:
+                if step >= self.total:
+                    return
+                yield [(epoch, i) for i in batch]
+                step += 1
+
+
 class TrainingLoop:
     """The optimisation loop: batches, steps, the log and the checkpoints."""
 
@@ -96,17 +124,15 @@ class TrainingLoop:
 
     def _batches(self, start: int) -> Iterator[tuple[int, dict[str, Tensor]]]:
         s = self.s
-        step = start
-        while step < s.total_steps:
-            epoch, offset = divmod(step, s.steps_per_epoch)
-            self.dataset.set_epoch(epoch)
-            batches = epoch_batches(len(self.dataset), s.batch_size, s.seed, epoch)[offset:]
-            batches = batches[: s.total_steps - step]
-            loader = DataLoader(self.dataset, batch_sampler=batches, num_workers=s.profile.num_workers,
-                                collate_fn=default_collate, pin_memory=s.device.type == "cuda")
-            for batch in loader:
-                yield epoch, batch
-                step += 1
+        batches = StepBatches(len(self.dataset), s.batch_size, s.seed, s.steps_per_epoch, start, s.total_steps)
+        workers = s.profile.num_workers
+        # one loader for the whole run: its workers (and their decoded-image caches)
+        # live as long as the run, preparing the next batches while the model steps
+        loader = DataLoader(self.dataset, batch_sampler=batches, num_workers=workers, collate_fn=default_collate,
+                            pin_memory=s.device.type == "cuda", persistent_workers=False,
+                            prefetch_factor=2 if workers else None)
+        for step, batch in enumerate(loader, start):
+            yield step // s.steps_per_epoch, batch
 
     def _step(self, batch: Mapping[str, Tensor], step: int) -> dict[str, float]:
         """One optimiser step; the loss terms and the learning rate."""

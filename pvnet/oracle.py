@@ -106,46 +106,44 @@ def gt_vector_field(
         raise PvbenchError("a degraded oracle field needs an explicit torch.Generator")
     k = kp.shape[0]
     h, w = mask_t.shape
-    ys, xs = torch.meshgrid(
-        torch.arange(h, dtype=torch.float64, device=device), torch.arange(w, dtype=torch.float64, device=device),
-        indexing="ij",
-    )
-    dx = kp[:, 0].view(k, 1, 1) - xs
-    dy = kp[:, 1].view(k, 1, 1) - ys
-    norm = torch.sqrt(dx * dx + dy * dy)
-    safe = torch.where(norm > 0, norm, torch.ones_like(norm))
-    m = mask_t.unsqueeze(0)
-    ux = torch.where(m & (norm > 0), dx / safe, 0.0)
-    uy = torch.where(m & (norm > 0), dy / safe, 0.0)
-    true_vertex = torch.stack([ux, uy], 1).reshape(2 * k, h, w)
-    vx, vy = ux, uy
-    outliers = torch.zeros(h, w, dtype=torch.bool, device=device)
+    # only the mask's pixels carry vectors: compute them there (row-major order,
+    # as the draws below index them) and scatter into zero (2K, H, W) maps
     idx = mask_t.reshape(-1).nonzero().squeeze(1)
     n = int(idx.numel())
+    ys = torch.div(idx, w, rounding_mode="floor").to(torch.float64)
+    xs = (idx % w).to(torch.float64)
+    dx = kp[:, 0:1] - xs  # (K, n)
+    dy = kp[:, 1:2] - ys
+    # a pixel on a keypoint (norm 0, so dx = dy = 0) gets the zero vector
+    norm = torch.sqrt(dx * dx + dy * dy).clamp_min_(torch.finfo(torch.float64).tiny)
+    ux, uy = dx / norm, dy / norm
+    vx, vy = ux, uy
+    outliers = torch.zeros(h, w, dtype=torch.bool, device=device)
     gdev = generator.device if generator is not None else device
     if angular_noise_deg > 0 and n:
         ang = torch.randn((k, n), generator=generator, device=gdev, dtype=torch.float64).to(device)
         ang = ang * math.radians(angular_noise_deg)
         c, s = torch.cos(ang), torch.sin(ang)
-        fx, fy = vx.reshape(k, -1)[:, idx], vy.reshape(k, -1)[:, idx]
-        vx = vx.clone().reshape(k, -1)
-        vy = vy.clone().reshape(k, -1)
-        vx[:, idx] = c * fx - s * fy
-        vy[:, idx] = s * fx + c * fy
-        vx, vy = vx.view(k, h, w), vy.view(k, h, w)
+        vx, vy = c * ux - s * uy, s * ux + c * uy
     n_out = int(round(outlier_fraction * n))
     if n_out:
         pick = torch.randperm(n, generator=generator, device=gdev)[:n_out].to(device)
-        sel = idx[pick]
         ang = torch.rand((k, n_out), generator=generator, device=gdev, dtype=torch.float64).to(device) * (2 * math.pi)
-        vx = vx.clone().reshape(k, -1)
-        vy = vy.clone().reshape(k, -1)
-        vx[:, sel] = torch.cos(ang)
-        vy[:, sel] = torch.sin(ang)
-        vx, vy = vx.view(k, h, w), vy.view(k, h, w)
-        outliers.view(-1)[sel] = True
-    vertex = torch.stack([vx, vy], 1).reshape(2 * k, h, w)
-    return OracleField(mask_t, vertex.to(torch.float32), true_vertex.to(torch.float32), outliers, kp)
+        vx, vy = vx.clone(), vy.clone()
+        vx[:, pick] = torch.cos(ang)
+        vy[:, pick] = torch.sin(ang)
+        outliers.view(-1)[idx[pick]] = True
+
+    def dense(fx: Tensor, fy: Tensor) -> Tensor:
+        """(K, n) components at the mask pixels -> (2K, H, W) float32, zero elsewhere."""
+        out = torch.zeros(k, 2, h * w, dtype=torch.float32, device=device)
+        out[:, 0, idx] = fx.to(torch.float32)
+        out[:, 1, idx] = fy.to(torch.float32)
+        return out.view(2 * k, h, w)
+
+    true_vertex = dense(ux, uy)
+    vertex = true_vertex if vx is ux else dense(vx, vy)
+    return OracleField(mask_t, vertex, true_vertex, outliers, kp)
 
 
 def oracle_outputs(field: OracleField, variant: str = "pvnet") -> dict[str, Tensor]:

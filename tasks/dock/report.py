@@ -36,7 +36,9 @@ def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    low = 0.0 if successes == 0 else max(0.0, centre - half)
+    high = 1.0 if successes == n else min(1.0, centre + half)
+    return low, high
 
 
 def summarise(rows: pd.DataFrame) -> pd.DataFrame:
@@ -99,7 +101,8 @@ def plot_success_against_add(summary: pd.DataFrame, path: Path) -> None:
         if g.empty:
             continue
         y = g["success_rate"].to_numpy()
-        err = np.vstack([y - g["ci_low"].to_numpy(), g["ci_high"].to_numpy() - y])
+        # clipped: at 0 or n successes the Wilson bound equals the rate up to rounding
+        err = np.clip(np.vstack([y - g["ci_low"].to_numpy(), g["ci_high"].to_numpy() - y]), 0.0, None)
         ax.errorbar(g["median_add_error"], 100 * y, yerr=100 * err, marker="o", capsize=3, label=env)
         for x, yy, name in zip(g["median_add_error"], y, g["estimator"]):
             ax.annotate(str(name), (x, 100 * yy), textcoords="offset points", xytext=(4, 4), fontsize=7)

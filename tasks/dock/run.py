@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
+import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -57,9 +58,26 @@ def _activate(backend: str) -> None:
     backends.activate(backends.resolve(backend)["backend"])
 
 
+def _share_cores(workers: int) -> None:
+    """Give each of ``workers`` processes its share of the cores for torch and OpenCV.
+
+    Every process would otherwise start a thread per core: with two workers on
+    two cores the oracle's and the networks' torch threads contend and an
+    episode ran five times slower than in one process.
+    """
+    import cv2
+    import torch
+
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    torch.set_num_threads(threads)
+    cv2.setNumThreads(threads)
+
+
 def _init(run: DockRun) -> None:
     global _WORLD
     _activate(run.backend)
+    if run.workers > 1:
+        _share_cores(min(run.workers, run.episodes))
     _WORLD = DockWorld(run.config, render=run.needs_render)
 
 

@@ -286,6 +286,27 @@ def test_dataset_is_seeded_per_sample(duck_root) -> None:
         assert torch.equal(a[2][key], a[2][key])
     b.set_epoch(1)
     assert not torch.equal(a[2]["keypoints_2d"], b[2]["keypoints_2d"])
+    # an (epoch, index) key draws that epoch's sample whatever the current epoch
+    assert torch.equal(b[2]["image"], a[(1, 2)]["image"]) and torch.equal(a[(0, 2)]["image"], a[2]["image"])
+
+
+def test_step_batches_resume_and_workers_give_the_same_batches(duck_root) -> None:
+    from torch.utils.data import DataLoader
+
+    from pvbench.pvnet.determinism import epoch_batches
+    from pvbench.pvnet.loop import StepBatches
+
+    whole = list(StepBatches(10, 3, 5, 3, 0, 8))
+    assert len(whole) == 8 and whole[:3] == [[(0, i) for i in b] for b in epoch_batches(10, 3, 5, 0)]
+    assert whole[3] == [(1, i) for i in epoch_batches(10, 3, 5, 1)[0]]
+    assert list(StepBatches(10, 3, 5, 3, 4, 8)) == whole[4:] and len(StepBatches(10, 3, 5, 3, 4, 8)) == 4
+    ds = PoseDataset(BopDataset(duck_root, "train"), [DUCK], InputSpec(0.25), (32, 32), AugmentConfig(), seed=4)
+    sampler = StepBatches(len(ds), 2, 0, len(ds) // 2, 0, len(ds) // 2 + 2)  # into the second epoch
+    serial = list(DataLoader(ds, batch_sampler=sampler))
+    worker = list(DataLoader(ds, batch_sampler=sampler, num_workers=1))
+    assert len(serial) == len(worker) == len(sampler)
+    for x, y in zip(serial, worker):
+        assert torch.equal(x["image"], y["image"]) and torch.equal(x["index"], y["index"])
 
 
 def test_dataset_without_crop_is_the_padded_inference_input(duck_root) -> None:

@@ -34,6 +34,24 @@ def test_wilson_interval_known_values() -> None:
     assert lo == pytest.approx(0.2993, abs=1e-4) and hi == pytest.approx(0.7007, abs=1e-4)
 
 
+def test_wilson_interval_holds_the_rate_and_the_plot_takes_every_edge(tmp_path: Path) -> None:
+    # at 4 of 4 the rounded upper bound once fell below the rate and the plot's error bars failed
+    for n in range(1, 41):
+        for k in range(n + 1):
+            lo, hi = wilson(k, n)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0
+        assert wilson(n, n)[1] == 1.0 and wilson(0, n)[0] == 0.0
+    rows = pd.DataFrame([
+        {"env": "land", "estimator": "oracle", "seed": 0, "episode": e, "success": True, "time_to_dock": 10.0,
+         "path_length": 1.0, "final_position_error": 0.01, "final_heading_error_deg": 1.0,
+         "estimate_fraction": 1.0, "ticks": 50, "add_error": 0.001, "start_range": 2.0, "outcome": "docked",
+         "sim_s": 10.0} for e in range(4)])
+    from pvbench.tasks.dock.report import plot_success_against_add
+
+    plot_success_against_add(summarise(rows), tmp_path / "p.png")
+    assert (tmp_path / "p.png").stat().st_size > 1000
+
+
 def test_filter_smooths_holds_gates_and_restarts() -> None:
     f = TargetFilter()
     assert not f.ready and f.state() is None
