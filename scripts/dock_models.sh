@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The docking study's models, resumable: a training set of the recovery module
 # rendered in the robot scenes (what the cabin camera sees: COUNT images per
-# environment, occlusion 0-0.6), the `cpu` profile's pvnet, pvnet-vc (its last
+# environment, occlusion 0-0.6, the module 0.5 to 3 m away: the episodes start
+# 1 to 3 m from it and close in), the `cpu` profile's pvnet, pvnet-vc (its last
 # layer, as the first paper trains it) and cos-pvnet on it, then the docking
 # study (scripts/dock_benchmark.sh) with the three models beside truth, oracle
 # and none. A finished dataset or model is kept, an interrupted one resumed.
@@ -14,6 +15,7 @@ VENV=${VENV:-.venv}
 PV="$VENV/bin/pvbench"
 export PVBENCH_WORKSPACE=${PVBENCH_WORKSPACE:-workspace}
 COUNT=${COUNT:-600}
+DISTANCE=${DISTANCE:-0.5:3.0}
 PROFILE=${PROFILE:-cpu}
 VC_STEPS=${VC_STEPS:-1500}
 DATA="$PVBENCH_WORKSPACE/datasets/dock-robot"
@@ -24,7 +26,7 @@ parts=()
 for env in land surface underwater; do
   out="$DATA-$env"
   "$PV" render --scene robot --env "$env" --models dock --objects dock --occlusion 0:0.6 --split train \
-    --count "$COUNT" --seed "$(( ${#parts[@]} + 7 ))" --out "$out" --workers 2 --no-check
+    --distance "$DISTANCE" --count "$COUNT" --seed "$(( ${#parts[@]} + 7 ))" --out "$out" --workers 2 --no-check
   parts+=("$out")
 done
 

@@ -15,8 +15,12 @@ from the episode's generator (:func:`episode_rng`):
 * **occluders**: 2 to 4 natural props of the environment (rocks and plants,
   logs, reeds and rocks, rocks and weeds) and 0 to 2 other objects between the
   start and the module, 0.15 to 0.5 m beside the straight line, plus the
-  background scatter. They hide the module from some viewpoints; they are not
-  obstacles (props do not collide), path planning is not part of the task;
+  background scatter. They hide the module from some viewpoints, but from the
+  start, with the robot turned to face it, at most ``MAX_START_OCCLUSION``
+  (0.6) of it: the prop hiding most of the rest is taken away until that holds
+  (measured with rays, not the renderer, so every estimator gets the same
+  scenes), as the search only turns on the spot. They are not obstacles
+  (props do not collide), path planning is not part of the task;
 * the **light** and, on the surface, the waves (the scene's frozen pattern,
   drifting from a drawn origin; the physics floats the robot on the same waves).
 
@@ -36,6 +40,8 @@ point (``STANDOFF`` in front of the face's centre) and its heading within
 
 from __future__ import annotations
 
+import contextlib
+
 import math
 import time
 from dataclasses import dataclass, field
@@ -49,6 +55,10 @@ from .filter import FilterConfig, TargetFilter, wrap
 
 ENVS = ("land", "surface", "underwater")
 DOCK_NAME = "dock"
+
+
+#: the most of the target the props may hide from the start, facing it (the training sets' upper occlusion)
+MAX_START_OCCLUSION = 0.6
 
 
 @dataclass(frozen=True)
@@ -306,7 +316,74 @@ class DockWorld:
             d.ctrl[h.servos] = jet_posture(cfg.env)
         self._place_occluders(rng, start, pos, natural_size)
         mujoco.mj_forward(self.model, d)
+        self._clear_start_view()
         return face, normal, hydro, r0
+
+    def start_view_hidden(self) -> tuple[float, dict[int, int]]:
+        """The fraction of the target hidden from the camera now, and the rays each prop stops.
+
+        Rays from the camera to the target's sample points (:attr:`points`),
+        against the props (scatter, target and occluder groups; not the ground,
+        the water or the robot): a ray whose first hit is not the target is
+        hidden, and counted against the prop it hit. The renderer is not used,
+        so every estimator (``truth`` runs without one) gets the same scenes.
+        """
+        import mujoco
+
+        from pvbench.render.robot import model as rm
+
+        m, d, w = self.model, self.data, self.world
+        eye = np.array(d.cam_xpos[self.robot.camera], dtype=np.float64)
+        body = w.props.index(self.prop)
+        R = np.array(d.mocap_quat[self.prop.mocap])
+        Rm = np.zeros(9)
+        mujoco.mju_quat2Mat(Rm, R)
+        pts = self.points @ Rm.reshape(3, 3).T + d.mocap_pos[self.prop.mocap]
+        vec = pts - eye
+        n = len(vec)
+        groups = np.zeros(6, np.uint8)
+        groups[[rm.GROUP_SCATTER, rm.GROUP_TARGET, rm.GROUP_OCCLUDER]] = 1
+        geomid = np.full(n, -1, np.int32)
+        dist = np.zeros(n)
+        mujoco.mj_multiRay(m, d, eye, vec.reshape(-1), groups, True, -1, geomid, dist, None, n, 1e3)
+        owners = np.where(geomid >= 0, w.geom_owner[np.maximum(geomid, 0)], -1)
+        hidden = (owners >= 0) & (owners != body)
+        by_prop = {int(k): int(c) for k, c in zip(*np.unique(owners[hidden], return_counts=True))}
+        return float(hidden.mean()) if n else 0.0, by_prop
+
+    @contextlib.contextmanager
+    def facing_target(self):
+        """Within the block the robot is turned, where it stands, to face the target."""
+        import mujoco
+
+        d, h = self.data, self.robot
+        quat = d.qpos[h.qpos + 3 : h.qpos + 7].copy()
+        xy = d.qpos[h.qpos : h.qpos + 2]
+        target = d.mocap_pos[self.prop.mocap]
+        to_target = math.atan2(target[1] - xy[1], target[0] - xy[0])
+        d.qpos[h.qpos + 3 : h.qpos + 7] = [math.cos(to_target / 2), 0.0, 0.0, math.sin(to_target / 2)]
+        mujoco.mj_forward(self.model, d)
+        try:
+            yield
+        finally:
+            d.qpos[h.qpos + 3 : h.qpos + 7] = quat
+            mujoco.mj_forward(self.model, d)
+
+    def _clear_start_view(self) -> None:
+        """Park the props that hide more than :data:`MAX_START_OCCLUSION` of the target from the start.
+
+        Measured with the robot turned to face the target from where it starts:
+        occluders may hide part of the module, as in the training sets, but
+        never all of it, since the search only turns in place.
+        """
+        import mujoco
+
+        with self.facing_target():
+            hidden, by_prop = self.start_view_hidden()
+            while hidden > MAX_START_OCCLUSION and by_prop:
+                self.world.park(self.world.props[max(by_prop, key=lambda k: (by_prop[k], -k))])
+                mujoco.mj_forward(self.model, self.data)
+                hidden, by_prop = self.start_view_hidden()
 
     def _place_occluders(self, rng: np.random.Generator, start: np.ndarray, target: np.ndarray, natural_size) -> None:
         """Natural props and other objects between the start and the target, and the background scatter."""

@@ -141,6 +141,28 @@ def land_world():
     w.close()
 
 
+@pytest.mark.parametrize("env", ["land", "surface", "underwater"])
+def test_the_start_view_hides_at_most_the_cap(env: str, monkeypatch) -> None:
+    from pvbench.tasks.dock import episode as ep
+
+    world = DockWorld(DockConfig(env=env), render=False)
+    try:
+        def worst() -> float:
+            out = []
+            for e in range(20):
+                world._setup(ep.episode_rng(0, e))
+                with world.facing_target():
+                    out.append(world.start_view_hidden()[0])
+            return max(out)
+
+        assert worst() <= ep.MAX_START_OCCLUSION
+        if env == "surface":  # without the cap a floating log hides the whole module in some of these episodes
+            monkeypatch.setattr(ep, "MAX_START_OCCLUSION", 1.0)
+            assert worst() > 0.9
+    finally:
+        world.close()
+
+
 def test_same_seed_same_episode_bit_for_bit(land_world) -> None:
     a = run_episode(land_world, "truth", 7, 3).as_row()
     b = run_episode(land_world, "truth", 7, 3).as_row()
