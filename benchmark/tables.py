@@ -258,17 +258,26 @@ def _paired_with_pvnet(sub: pd.DataFrame, method: str, col: str) -> tuple[pd.Ser
     return other.loc[common], base.loc[common]
 
 
+#: method -> its control: the same network trained the same way except for the one change a paper claims
+#: (``pvnet+vc-head`` is pvnet given pvnet-vc's extra last-layer steps, without the confidence filter)
+CONTROLS = {"pvnet-vc": "pvnet+vc-head"}
+
+
+def _comparisons(methods: list[str]) -> list[tuple[str, str]]:
+    """``(method, baseline)`` pairs: every method against pvnet, and against its control where it has one."""
+    pairs = [(m, "pvnet") for m in methods if m not in ("pvnet", "oracle")]
+    pairs += [(m, c) for m, c in CONTROLS.items() if m in methods and c in methods]
+    return pairs
+
+
 def paired_table(df: pd.DataFrame, protocol: str, metric: tuple[str, str, str]) -> Table | None:
     col, label, key = metric
     sub = df[df["protocol"] == protocol]
     if "pvnet" not in set(sub["method"]):
         return None
     rows, long = [], []
-    base_rows = sub[sub["method"] == "pvnet"]
-    for m in _methods(sub):
-        if m in ("pvnet", "oracle"):
-            continue
-        mine = sub[sub["method"] == m]
+    for m, base in _comparisons(_methods(sub)):
+        mine, base_rows = sub[sub["method"] == m], sub[sub["method"] == base]
         for obj in _objects(sub):
             a_rows, b_rows = mine[mine["object"] == obj], base_rows[base_rows["object"] == obj]
             seeds = [x for x in _seeds_of(a_rows) if x in set(_seeds_of(b_rows))]
@@ -284,34 +293,40 @@ def paired_table(df: pd.DataFrame, protocol: str, metric: tuple[str, str, str]) 
             for i, sd in enumerate(seeds):
                 ok = np.isfinite(a[i]) & np.isfinite(b[i])
                 n10, n01, p = mcnemar(a[i][ok].astype(bool), b[i][ok].astype(bool))
-                d = paired_difference(a[i:i + 1], b[i:i + 1], _seed(protocol, key, m, obj, i))
-                rows.append([m, obj, _seed_text(sd), str(int(ok.sum())), str(n10), str(n01), _diff_text(d),
+                d = paired_difference(a[i:i + 1], b[i:i + 1], _seed(protocol, key, m, base, obj, i))
+                rows.append([m, base, obj, _seed_text(sd), str(int(ok.sum())), str(n10), str(n01), _diff_text(d),
                              f"{p:.3g}", f"{100 * d.mdd:.1f}"])
-                long.append({"protocol": protocol, "metric": key, "method": m, "object": obj, "seed": _seed_text(sd),
-                             "n": int(ok.sum()), "only_method": n10, "only_pvnet": n01, "diff": 100 * d.diff,
-                             "diff_lo": 100 * d.lo, "diff_hi": 100 * d.hi, "p": p, "test": "mcnemar", "mdd": 100 * d.mdd})
+                long.append({"protocol": protocol, "metric": key, "method": m, "baseline": base, "object": obj,
+                             "seed": _seed_text(sd), "n": int(ok.sum()), "only_method": n10, "only_baseline": n01,
+                             "diff": 100 * d.diff, "diff_lo": 100 * d.lo, "diff_hi": 100 * d.hi, "p": p,
+                             "test": "mcnemar", "mdd": 100 * d.mdd})
             if len(seeds) > 1:
-                d = paired_difference(a, b, _seed(protocol, key, m, obj, "pooled"))
-                rows.append([m, obj, f"pooled ({len(seeds)})", str(d.n_targets), "-", "-", _diff_text(d),
+                d = paired_difference(a, b, _seed(protocol, key, m, base, obj, "pooled"))
+                rows.append([m, base, obj, f"pooled ({len(seeds)})", str(d.n_targets), "-", "-", _diff_text(d),
                              f"{d.p:.3g}", f"{100 * d.mdd:.1f}"])
-                long.append({"protocol": protocol, "metric": key, "method": m, "object": obj, "seed": "pooled",
-                             "n": d.n_targets, "only_method": np.nan, "only_pvnet": np.nan, "diff": 100 * d.diff,
-                             "diff_lo": 100 * d.lo, "diff_hi": 100 * d.hi, "p": d.p, "test": "two-level bootstrap",
-                             "mdd": 100 * d.mdd})
+                long.append({"protocol": protocol, "metric": key, "method": m, "baseline": base, "object": obj,
+                             "seed": "pooled", "n": d.n_targets, "only_method": np.nan, "only_baseline": np.nan,
+                             "diff": 100 * d.diff, "diff_lo": 100 * d.lo, "diff_hi": 100 * d.hi, "p": d.p,
+                             "test": "two-level bootstrap", "mdd": 100 * d.mdd})
     if not rows:
         return None
     if not any(r["seed"] == "pooled" for r in long):  # one seed per comparison: no seed column
-        rows = [r[:2] + r[3:] for r in rows]
+        rows = [r[:3] + r[4:] for r in rows]
         long = [{k: v for k, v in r.items() if k != "seed"} for r in long]
-    header = ["method", "object"] + (["training seed"] if len(rows[0]) == 9 else []) + ["paired targets", "passes only with method", "passes only with pvnet",
-              "difference, points [95% CI]", "p", "detectable difference (points)"]
-    notes = ["seed by seed: exact two-sided McNemar test on the same targets (the method's seed s against pvnet's seed s); "
-             "p < 0.05: the difference is unlikely to be chance.",
-             "difference: the method's pass rate minus pvnet's, in percentage points, with a paired bootstrap CI over targets "
-             "(pooled rows: over seeds, then targets, with a two-sided bootstrap p).",
+    header = ["method", "against", "object"] + (["training seed"] if len(rows[0]) == 10 else []) + [
+        "paired targets", "passes only with method", "passes only with the baseline",
+        "difference, points [95% CI]", "p", "detectable difference (points)"]
+    notes = ["seed by seed: exact two-sided McNemar test on the same targets (the method's seed s against the "
+             "baseline's seed s); p < 0.05: the difference is unlikely to be chance.",
+             "against: pvnet, and a method's control where the run has one "
+             + ", ".join(f"({m} against {c}: the same extra last-layer training without the confidence filter)"
+                         for m, c in CONTROLS.items()) + ".",
+             "difference: the method's pass rate minus the baseline's, in percentage points, with a paired bootstrap "
+             "CI over targets (pooled rows: over seeds, then targets, with a two-sided bootstrap p).",
              "detectable difference: 2.8 bootstrap standard errors of the difference, the true difference this design "
              "(these targets and seeds) detects at the 5% level with 80% power; smaller differences cannot be claimed either way."]
-    return Table(f"{protocol}-{key}-mcnemar", f"{protocol}: {label}, paired test against pvnet", header, rows, notes, long)
+    return Table(f"{protocol}-{key}-mcnemar", f"{protocol}: {label}, paired tests against pvnet and the controls",
+                 header, rows, notes, long)
 
 
 def _seed_text(seed) -> str:

@@ -98,3 +98,21 @@ def test_tables_command_writes_the_headline_file(tmp_path, capsys) -> None:
     assert main(["tables", "--results", str(tmp_path / "results.csv"), "--quiet", "--headline", str(target)]) == 0
     assert target.read_bytes() == (tmp_path / "headline.csv").read_bytes()
     assert "headline figures ->" in capsys.readouterr().out
+
+
+def test_a_method_is_also_paired_with_its_control(tmp_path) -> None:
+    df = seeded_results(1)
+    control = df[df["variant"] == "pvnet"].copy()
+    control["method"] = "pvnet+vc-head"
+    control["model"] = [f"pvnet+vc-head-{o}-s0" for o in control["object"]]
+    control["proj_pass"] = True  # far better than pvnet-vc's 40%
+    df = pd.concat([df.assign(method=df["variant"]), control], ignore_index=True)
+    write_results(tmp_path / "results.csv", df)
+    build(read_results(tmp_path / "results.csv"), tmp_path / "out", {"lm": "LINEMOD", "lmo": "LM-O"}, None)
+    paired = pd.read_csv(tmp_path / "out" / "tables" / "lm-proj2d-mcnemar.csv")
+    duck = paired[paired["object"] == "duck"].set_index(["method", "baseline"])
+    assert {("pvnet-vc", "pvnet"), ("pvnet-vc", "pvnet+vc-head"), ("pvnet+vc-head", "pvnet")} <= set(duck.index)
+    vs_control = duck.loc[("pvnet-vc", "pvnet+vc-head")]
+    assert vs_control["diff"] < -30 and vs_control["p"] < 0.01 and vs_control["only_method"] == 0
+    md = (tmp_path / "out" / "tables" / "lm-proj2d-mcnemar.md").read_text()
+    assert "| pvnet-vc | pvnet+vc-head | duck |" in md
