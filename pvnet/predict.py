@@ -108,6 +108,10 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+#: what runs the network: torch (checkpoints) or onnxruntime (files of ``pvbench export``)
+RUNTIMES = ("torch", "onnx")
+
+
 class Predictor:
     """A trained model ready to predict poses.
 
@@ -127,6 +131,11 @@ class Predictor:
         pipeline: ``"auto"`` (a model trained on object-centric crops runs in
             two stages, any other on the whole image), ``"two-stage"`` or
             ``"full"`` (one pass over the whole image at the model's input scale).
+        runtime: ``"torch"`` (``checkpoint`` is a checkpoint) or ``"onnx"``
+            (``checkpoint`` is an ``.onnx`` file of ``pvbench export``, run by
+            onnxruntime on the CPU; its metadata gives the settings and the
+            keypoints). Voting and PnP are the same for both.
+        threads: onnxruntime's intra-op threads (default: one per core).
         second_passes: crops per object in two-stage mode, each placed by the
             previous pass (1: the first pass places the only crop; the
             default 2 re-centres it on the first crop's pose, which lowered
@@ -146,9 +155,32 @@ class Predictor:
     def __init__(self, checkpoint: str | Path, device: str | None = None, models: ModelSet | None = None,
                  voting: VotingConfig = VotingConfig(), pnp: PnPConfig = PnPConfig(),
                  method: str = "uncertainty", seed: int = 0, pixel_filter: str | None = None,
-                 also_filters: tuple[str, ...] = (), pipeline: str = "auto", second_passes: int = 2):
-        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-        self.model, self.meta = load_model(checkpoint, device=self.device)
+                 also_filters: tuple[str, ...] = (), pipeline: str = "auto", second_passes: int = 2,
+                 runtime: str = "torch", threads: int | None = None):
+        from .export import is_onnx_file
+
+        if runtime not in RUNTIMES:
+            raise PvbenchError(f"unknown runtime '{runtime}'; known: {', '.join(RUNTIMES)}")
+        self.runtime = runtime
+        exported = {}
+        if runtime == "onnx":
+            if not is_onnx_file(checkpoint):
+                raise PvbenchError(f"{checkpoint}: --runtime onnx needs an exported .onnx file "
+                                   f"(pvbench export --checkpoint MODEL_DIR --out model.onnx)")
+            if device not in (None, "cpu"):
+                raise PvbenchError(f"--runtime onnx runs on the CPU, not on {device!r}")
+            from .export import OnnxNetwork
+
+            self.device = torch.device("cpu")
+            self.model = OnnxNetwork(checkpoint, threads=threads)
+            exported = self.model.metadata
+            self.meta = CheckpointMeta.from_dict(exported["meta"], checkpoint)
+        else:
+            if is_onnx_file(checkpoint):
+                raise PvbenchError(f"{checkpoint}: an ONNX export; run it with --runtime onnx (torch reads checkpoint.pt "
+                                   f"or its model folder)")
+            self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+            self.model, self.meta = load_model(checkpoint, device=self.device)
         self.checkpoint = Path(checkpoint)
         self.voting, self.pnp, self.method, self.seed = voting, pnp, method, seed
         self.filter = get_pixel_filter(pixel_filter or self.meta.variant)
@@ -173,13 +205,19 @@ class Predictor:
         self.second_passes = second_passes
         self.models = models or _training_models(self.meta)
         k = self.meta.num_keypoints
-        self.keypoints_3d = {}
+        #: per object id: 3D keypoints (K, 3), diameter, and the 3D box's corners (8, 3) for overlays
+        self.keypoints_3d, self.diameters, self.corners = {}, {}, {}
         for ref in self.meta.objects:
+            if exported and models is None:  # the export carries its keypoints: no model set needed
+                self.keypoints_3d[ref.id] = np.asarray(exported["keypoints_3d"][str(ref.id)], dtype=np.float64)
+                self.diameters[ref.id] = float(exported["diameters"][str(ref.id)])
+                self.corners[ref.id] = np.asarray(exported["box_corners"][str(ref.id)], dtype=np.float64)
+                continue
             if ref.id not in self.models:
                 raise PvbenchError(f"{checkpoint}: object {ref.name} (id {ref.id}) is not in the model set ({self.models.describe()})")
-            kp = self.models.keypoints(ref.id, k - 1)
-            self.keypoints_3d[ref.id] = kp
-        self.diameters = {ref.id: self.models.info(ref.id).diameter for ref in self.meta.objects}
+            self.keypoints_3d[ref.id] = self.models.keypoints(ref.id, k - 1)
+            self.diameters[ref.id] = self.models.info(ref.id).diameter
+            self.corners[ref.id] = np.asarray(self.models.mesh(ref.id).corners, dtype=np.float64)
 
     @property
     def variant(self) -> str:
@@ -194,7 +232,10 @@ class Predictor:
         """The method label of this model voted with ``pixel_filter``."""
         label = method_label(self.meta.variant, str(self.meta.train_config.get("strategy", "full")), pixel_filter)
         own = "two-stage" if self.meta.train_config.get("object_crop") else "full"
-        return label if self.pipeline == own else f"{label}:{self.pipeline}"
+        label = label if self.pipeline == own else f"{label}:{self.pipeline}"
+        if self.runtime == "onnx":
+            label += ":onnx-int8" if self.model.metadata.get("int8") else ":onnx"
+        return label
 
     def predict(self, rgb: np.ndarray, camera: Camera) -> list[Prediction]:
         """Poses of the model's objects in ``rgb`` (H, W, 3) uint8, taken with ``camera``."""

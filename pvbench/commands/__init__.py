@@ -13,6 +13,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("pvbench.commands.train", "train a PVNet variant on a dataset"),
     "pretrain": ("pvbench.commands.pretrain", "pretrain the shared encoder on pvbench's own renders"),
     "predict": ("pvbench.commands.predict", "predict poses in images with a trained model"),
+    "export": ("pvbench.commands.export", "export a trained network to ONNX (with int8 quantisation)"),
     "evaluate": ("pvbench.commands.evaluate", "score trained models (and the oracle) on the protocols"),
     "tables": ("pvbench.commands.tables", "paper-style tables and figures from evaluation results"),
     "check": ("pvbench.commands.check", "check a dataset's files and labels"),

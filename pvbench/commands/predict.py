@@ -17,7 +17,11 @@ from pvbench.errors import PvbenchError
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("images", nargs="+", type=Path, metavar="IMAGE")
-    parser.add_argument("--checkpoint", type=Path, required=True, help="checkpoint.pt or its model folder")
+    parser.add_argument("--checkpoint", type=Path, required=True,
+                        help="checkpoint.pt or its model folder; with --runtime onnx, a file of pvbench export")
+    parser.add_argument("--runtime", default="torch", choices=("torch", "onnx"),
+                        help="torch (a checkpoint) or onnx (onnxruntime on an exported .onnx file)")
+    parser.add_argument("--threads", type=int, help="onnxruntime threads (default: one per core)")
     parser.add_argument("--camera", help="intrinsics fx,fy,cx,cy (default: from the dataset, or LINEMOD's at 640x480)")
     parser.add_argument("--overlay", type=Path, metavar="DIR", help="write <image>_overlay.png files here")
     parser.add_argument("--json", type=Path, help="write the predictions to this file (default: stdout)")
@@ -62,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
     from pvbench.pvnet.predict import Predictor
 
     predictor = Predictor(args.checkpoint, device=args.device, method=args.pnp, seed=args.seed,
-                          pixel_filter=args.pixel_filter, pipeline=args.pipeline)
+                          pixel_filter=args.pixel_filter, pipeline=args.pipeline, runtime=args.runtime,
+                          threads=args.threads)
     results = []
     for image in args.images:
         rgb = read_rgb(image)
@@ -77,12 +82,12 @@ def run(args: argparse.Namespace) -> int:
         else:
             raise PvbenchError(f"{image}: a {w}x{h} image outside a dataset needs --camera fx,fy,cx,cy")
         preds = predictor.predict(rgb, camera)
-        entry = {"image": str(image), "camera_K": camera.K.tolist(), "variant": predictor.variant, "pixel_filter": predictor.filter.name, "pipeline": predictor.pipeline, "objects": [p.as_dict() for p in preds]}
+        entry = {"image": str(image), "camera_K": camera.K.tolist(), "variant": predictor.variant, "pixel_filter": predictor.filter.name, "pipeline": predictor.pipeline, "runtime": predictor.runtime, "objects": [p.as_dict() for p in preds]}
         results.append(entry)
         if args.overlay:
             img = rgb.copy()
             for p in preds:
-                corners = predictor.models.mesh(p.obj_id).corners
+                corners = predictor.corners[p.obj_id]
                 if ctx is not None:
                     for t in ctx[1].targets:
                         if t.obj_id == p.obj_id:
