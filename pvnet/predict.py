@@ -136,6 +136,7 @@ class Predictor:
             onnxruntime on the CPU; its metadata gives the settings and the
             keypoints). Voting and PnP are the same for both.
         threads: onnxruntime's intra-op threads (default: one per core).
+        precision: ``"fp32"``, or ``"bf16"`` (torch: the network under bf16 autocast, as training runs it).
         second_passes: crops per object in two-stage mode, each placed by the
             previous pass (1: the first pass places the only crop; the
             default 2 re-centres it on the first crop's pose, which lowered
@@ -156,12 +157,15 @@ class Predictor:
                  voting: VotingConfig = VotingConfig(), pnp: PnPConfig = PnPConfig(),
                  method: str = "uncertainty", seed: int = 0, pixel_filter: str | None = None,
                  also_filters: tuple[str, ...] = (), pipeline: str = "auto", second_passes: int = 2,
-                 runtime: str = "torch", threads: int | None = None):
+                 runtime: str = "torch", threads: int | None = None, precision: str = "fp32"):
         from .export import is_onnx_file
 
         if runtime not in RUNTIMES:
             raise PvbenchError(f"unknown runtime '{runtime}'; known: {', '.join(RUNTIMES)}")
         self.runtime = runtime
+        if precision not in ("fp32", "bf16") or (precision == "bf16" and runtime != "torch"):
+            raise PvbenchError(f"precision must be fp32, or bf16 with the torch runtime; got {precision!r} ({runtime})")
+        self.precision = precision
         exported = {}
         if runtime == "onnx":
             if not is_onnx_file(checkpoint):
@@ -235,6 +239,8 @@ class Predictor:
         label = label if self.pipeline == own else f"{label}:{self.pipeline}"
         if self.runtime == "onnx":
             label += ":onnx-int8" if self.model.metadata.get("int8") else ":onnx"
+        elif self.precision == "bf16":
+            label += ":bf16"
         return label
 
     def predict(self, rgb: np.ndarray, camera: Camera) -> list[Prediction]:
@@ -254,7 +260,7 @@ class Predictor:
         t0 = time.perf_counter()
         prep = prepare_input(rgb, self.meta.input, self.device)
         t1 = time.perf_counter()
-        raw = self.model(prep.image)
+        raw = self._network(prep.image)
         outputs = {name: prep.unpad(v) for name, v in raw.items()}
         _sync(self.device)
         t2 = time.perf_counter()
@@ -268,6 +274,13 @@ class Predictor:
                 views = [view if view.failed else self._second_pass(rgb, camera, c, view, shared)
                          for c, view in enumerate(views)]
         return {f.name: self._poses(views, camera, f, shared) for f in (filters or self.filters)}
+
+    def _network(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The network's float32 outputs on ``x`` (under bf16 autocast for ``precision="bf16"``)."""
+        if self.precision == "bf16":
+            with torch.autocast(self.device.type, dtype=torch.bfloat16):
+                return {k: v.float() for k, v in self.model(x).items()}
+        return self.model(x)
 
     def _vote_and_solve(self, view: _View, obj_id: int, camera: Camera, flt):
         """``(mask, votes, keypoints, covariances, pose, (voting ms, pnp ms))``; keypoints and covariances in image pixels."""
@@ -302,7 +315,7 @@ class Predictor:
         if self.device.type == "cpu":
             x = x.contiguous(memory_format=torch.channels_last)
         tc = time.perf_counter()
-        raw = self.model(x)
+        raw = self._network(x)
         _sync(self.device)
         td = time.perf_counter()
         shared["prepare"] += 1000 * (tc - tb)

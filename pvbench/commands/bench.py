@@ -114,6 +114,33 @@ def _vote_run(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- infer ------------------------------------------------------------------------
+
+
+def _infer_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", type=Path, required=True, help="a trained model folder")
+    parser.add_argument("--protocols", default="lm,lmo", help="protocols scored for accuracy (lm,lmo); the first is timed")
+    parser.add_argument("--protocols-dir", type=Path, help="where the protocols are ($PVBENCH_WORKSPACE/protocols)")
+    parser.add_argument("--runtimes", default=",".join(("torch-fp32", "torch-bf16", "onnx-fp32", "onnx-int8")),
+                        help="runtimes, comma-separated (torch-fp32,torch-bf16,onnx-fp32,onnx-int8)")
+    parser.add_argument("--threads", default="1,2", help="thread counts to time (1,2)")
+    parser.add_argument("--count", type=int, default=30, help="images timed per runtime and thread count (30)")
+    parser.add_argument("--no-accuracy", action="store_true", help="time only")
+    parser.add_argument("--calibrate", type=Path, help="int8 calibration dataset (the model's training set)")
+    parser.add_argument("--json", type=Path, help="also write the results as JSON")
+
+
+def _infer_run(args: argparse.Namespace) -> int:
+    from pvbench.benchmark.speed_infer import InferBenchOptions, run
+
+    run(InferBenchOptions(
+        model=args.model, protocols=_list(args.protocols) or ("lm",), protocols_dir=args.protocols_dir,
+        runtimes=_list(args.runtimes) or (), threads=_ints(args.threads, "--threads", "1,2"), count=args.count,
+        accuracy=not args.no_accuracy, calibrate=args.calibrate, json=args.json,
+    ))
+    return 0
+
+
 # --- dock -------------------------------------------------------------------------
 
 
@@ -140,6 +167,8 @@ BENCHMARKS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Call
     "render": ("rendering throughput and worker memory", _render_arguments, _render_run),
     "train": ("training images/s and forward latency per variant", _train_arguments, _train_run),
     "vote": ("keypoint voting and PnP time and accuracy", _vote_arguments, _vote_run),
+    "infer": ("image-to-pose speed per runtime (torch, bf16, onnxruntime fp32 / int8) and threads, "
+              "with each runtime's accuracy", _infer_arguments, _infer_run),
     "dock": ("the docking loop's real-time factor per estimator and where the time goes", _dock_arguments, _dock_run),
 }
 

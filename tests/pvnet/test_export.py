@@ -202,3 +202,24 @@ def test_unknown_variant_checkpoint_is_refused(trained, tmp_path) -> None:
     torch.save(raw, tmp_path / "u" / "checkpoint.pt")
     p = cli("export", "--checkpoint", str(tmp_path / "u"), "--out", str(tmp_path / "u.onnx"))
     assert p.returncode == 2 and "no-such-net" in p.stderr and not (tmp_path / "u.onnx").exists()
+
+
+def test_bench_infer_times_every_runtime_and_scores_each(trained, tmp_path) -> None:
+    root, data, models = trained
+    protos = tmp_path / "protocols"
+    for name in ("lm", "lmo"):
+        (protos / name).mkdir(parents=True)
+        (protos / name / "duck").symlink_to(data)
+    out = tmp_path / "infer.json"
+    p = _ok(cli("bench", "infer", "--model", str(models["cos-pvnet"]), "--protocols-dir", str(protos),
+                "--threads", "1", "--count", "2", "--json", str(out)))
+    result = json.loads(out.read_text())
+    assert [r["runtime"] for r in result["rows"]] == ["torch-fp32", "torch-bf16", "onnx-fp32", "onnx-int8"]
+    for r in result["rows"]:
+        assert r["fps"] > 0 and r["pipeline"] == "two-stage" and r["network_640x480_ms"] > 0
+        assert r["ms"]["total"] >= r["ms"]["network"] > 0 and r["ms"]["decode"] > 0
+    acc = result["accuracy"]
+    assert set(acc) == {"torch-fp32", "torch-bf16", "onnx-fp32", "onnx-int8"}
+    assert acc["onnx-fp32"]["lm"]["targets"] == acc["torch-fp32"]["lm"]["targets"] == 12
+    assert acc["torch-fp32"]["lm"]["add_change"] == 0.0 and acc["torch-fp32"]["keypoint_diff_px_median"] == 0.0
+    assert "| onnx-int8 | 1 |" in p.stdout and "lmo ADD(-S) %" in p.stdout
