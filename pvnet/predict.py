@@ -243,35 +243,57 @@ class Predictor:
             label += ":bf16"
         return label
 
-    def predict(self, rgb: np.ndarray, camera: Camera) -> list[Prediction]:
-        """Poses of the model's objects in ``rgb`` (H, W, 3) uint8, taken with ``camera``."""
-        return self.predict_all(rgb, camera, self.filters[:1])[self.filter.name]
+    def predict(self, rgb: np.ndarray, camera: Camera, prior: dict[int, np.ndarray] | None = None) -> list[Prediction]:
+        """Poses of the model's objects in ``rgb`` (H, W, 3) uint8, taken with ``camera``.
+
+        ``prior``: ``{obj_id: (4, 4) T_m2c}``, a pose expected for an object (a
+        tracker's prediction from earlier frames). A two-stage model then places
+        that object's first crop from it instead of from a whole-image pass, which
+        runs only for objects without a usable prior (none, behind the camera, or
+        centred outside the image). Tracking this way costs the crop passes only.
+        """
+        return self.predict_all(rgb, camera, self.filters[:1], prior=prior)[self.filter.name]
 
     @torch.inference_mode()
-    def predict_all(self, rgb: np.ndarray, camera: Camera,
-                    filters: tuple | None = None) -> dict[str, list[Prediction]]:
+    def predict_all(self, rgb: np.ndarray, camera: Camera, filters: tuple | None = None,
+                    prior: dict[int, np.ndarray] | None = None) -> dict[str, list[Prediction]]:
         """``{filter name: poses}`` for each of ``filters`` (default :attr:`filters`), from one network run.
 
         Each prediction's ``timings_ms`` holds the shared preparation and
-        network times and its own filter's voting and PnP times.
+        network times and its own filter's voting and PnP times. ``prior``: as
+        :meth:`predict`.
         """
         if (rgb.shape[1], rgb.shape[0]) != (camera.width, camera.height):
             raise PvbenchError(f"image is {rgb.shape[1]}x{rgb.shape[0]} but the camera is {camera.width}x{camera.height}")
-        t0 = time.perf_counter()
-        prep = prepare_input(rgb, self.meta.input, self.device)
-        t1 = time.perf_counter()
-        raw = self._network(prep.image)
-        outputs = {name: prep.unpad(v) for name, v in raw.items()}
-        _sync(self.device)
-        t2 = time.perf_counter()
-        shared = {"prepare": 1000 * (t1 - t0), "network": 1000 * (t2 - t1)}
+        if prior and self.crop is None:
+            raise PvbenchError(f"{self.checkpoint}: a pose prior places crops; it needs a two-stage model "
+                               f"(trained with --object-crop)")
+        placed = {}
+        for c, ref in enumerate(self.meta.objects):
+            T = (prior or {}).get(ref.id)
+            place = self._prior_placement(np.asarray(T, np.float64), camera, ref.id) if T is not None else None
+            if place is not None:
+                placed[c] = place
+        shared = {"prepare": 0.0, "network": 0.0}
         k = self.meta.num_keypoints
-        views = [_View(_split_object(outputs, c, k, self.meta.num_classes), prep.to_original,
-                       np.array([prep.original_hw[1] / prep.input_hw[1], prep.original_hw[0] / prep.input_hw[0]]),
-                       None) for c in range(self.meta.num_classes)]
+        if len(placed) < self.meta.num_classes:
+            t0 = time.perf_counter()
+            prep = prepare_input(rgb, self.meta.input, self.device)
+            t1 = time.perf_counter()
+            raw = self._network(prep.image)
+            outputs = {name: prep.unpad(v) for name, v in raw.items()}
+            _sync(self.device)
+            t2 = time.perf_counter()
+            shared = {"prepare": 1000 * (t1 - t0), "network": 1000 * (t2 - t1)}
+            views = [_View(_split_object(outputs, c, k, self.meta.num_classes), prep.to_original,
+                           np.array([prep.original_hw[1] / prep.input_hw[1], prep.original_hw[0] / prep.input_hw[0]]),
+                           None) for c in range(self.meta.num_classes)]
+        else:
+            views = [_View({}, None, np.ones(2), "placed by the prior") for _ in range(self.meta.num_classes)]
         if self.crop is not None:
-            for _ in range(self.second_passes):  # each pass is placed by the previous one
-                views = [view if view.failed else self._second_pass(rgb, camera, c, view, shared)
+            for i in range(self.second_passes):  # each pass is placed by the previous one (the first: by a prior)
+                views = [self._crop_view(rgb, c, placed[c], shared) if i == 0 and c in placed
+                         else view if view.failed else self._second_pass(rgb, camera, c, view, shared)
                          for c, view in enumerate(views)]
         return {f.name: self._poses(views, camera, f, shared) for f in (filters or self.filters)}
 
@@ -309,6 +331,24 @@ class Predictor:
         shared["first_pass_voting"] = shared.get("first_pass_voting", 0.0) + 1000 * (tb - ta)
         if place is None:
             return dataclasses.replace(first, failed="the first pass found no object pixel")
+        return self._crop_view(rgb, c, place, shared)
+
+    def _prior_placement(self, T: np.ndarray, camera: Camera, obj_id: int) -> tuple[np.ndarray, float] | None:
+        """``(centre, projected diameter)`` of a prior pose, or None when it is no use (behind, outside)."""
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise PvbenchError(f"a pose prior must be a finite 4x4 matrix, got shape {T.shape}")
+        X = T[:3, :3] @ self.keypoints_3d[obj_id][0] + T[:3, 3]
+        if X[2] <= 1e-3:
+            return None
+        u = camera.K[0, 0] * X[0] / X[2] + camera.K[0, 2]
+        v = camera.K[1, 1] * X[1] / X[2] + camera.K[1, 2]
+        if not (0 <= u < camera.width and 0 <= v < camera.height):
+            return None
+        return np.array([u, v]), projected_diameter(camera.K, self.diameters[obj_id], float(X[2]))
+
+    def _crop_view(self, rgb: np.ndarray, c: int, place: tuple[np.ndarray, float], shared: dict[str, float]) -> _View:
+        """The network's outputs on the crop of object ``c`` at ``place`` = ``(centre, projected diameter)``."""
+        tb = time.perf_counter()
         m, s = crop_affine(place[0], place[1], self.crop)
         patch = warp_image(rgb, m, s, self.crop.size, self.meta.input.fill_rgb())
         x = normalize_image(patch, self.meta.input)[None].to(self.device)

@@ -36,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(a fraction of the target's diameter)")
     p.add_argument("--tick-hz", type=float, default=5.0, help="camera ticks per second (5)")
     p.add_argument("--time-limit", type=float, default=60.0, help="simulated seconds per episode (60)")
+    p.add_argument("--no-tracking", action="store_true",
+                   help="a model runs its whole-image pass on every frame (default: while the filter tracks the "
+                        "module, its prediction places the crop of a two-stage model)")
     p.add_argument("--workers", type=int, default=1, help="episodes in parallel processes (1)")
     p.add_argument("--backend", default="auto", help="OpenGL backend of the camera renderer (auto, egl, osmesa)")
     p.add_argument("--out", type=Path, help="results folder (default: $PVBENCH_WORKSPACE/results/dock)")
@@ -56,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     from pvbench.tasks.dock.run import DockRun, check_video_path, run_dock, write_video
 
     config = DockConfig(env=args.env, target=args.target.strip().lower(), tick_hz=args.tick_hz,
-                        time_limit=args.time_limit)
+                        time_limit=args.time_limit, tracking=not args.no_tracking)
     dock_run = DockRun(config, args.estimator, args.episodes, args.seed, args.pose_noise, args.workers, args.backend)
     dock_run.check()
     if args.video is not None and not 0 <= args.video_episode < args.episodes:

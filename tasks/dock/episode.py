@@ -80,6 +80,10 @@ class DockConfig:
     object_occluders: tuple[int, int] = (0, 2)
     width: int = 640
     height: int = 480
+    #: a two-stage model places its crop by the filter's prediction while the filter tracks
+    tracking: bool = True
+    #: the filter tracks while its last accepted estimate is at most this old (s)
+    tracking_age_s: float = 1.0
 
     def check(self) -> None:
         if self.env not in ENVS:
@@ -319,6 +323,21 @@ class DockWorld:
         self._clear_start_view()
         return face, normal, hydro, r0
 
+    def predicted_pose(self, flt: TargetFilter, t: float) -> np.ndarray | None:
+        """The filter's prediction at ``t`` as the target's pose in the camera (upright, turned by its yaw)."""
+        from pvbench.geometry.transforms import make_transform
+        from pvbench.render.robot.frame import camera_view
+        from pvbench.render.robot.frame import yaw as yaw_matrix
+
+        flt.predict(t)
+        state = flt.state()
+        if state is None:
+            return None
+        f_w, f_yaw = state
+        R_w = yaw_matrix(f_yaw - math.atan2(self.face_normal[1], self.face_normal[0]))
+        view = camera_view(self.data, self.robot.camera)
+        return make_transform(view.R.T @ R_w, view.to_cam(f_w - R_w @ self.face_point))
+
     def start_view_hidden(self) -> tuple[float, dict[int, int]]:
         """The fraction of the target hidden from the camera now, and the rays each prop stops.
 
@@ -511,7 +530,7 @@ def run_episode(dw: DockWorld, estimator_spec: str, seed: int, episode: int, pos
     water_rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(episode), 0x57A7]))
     estimator = make_estimator(estimator_spec, obj_id=dw.obj_id, keypoints_3d=dw.keypoints_3d, points=dw.points,
                                diameter=dw.diameter, camera=dw.camera, pose_noise=pose_noise, rng=est_rng,
-                               seed=int(rng.integers(2**31)))
+                               seed=int(rng.integers(2**31)), tracking=cfg.tracking)
     need_rgb = estimator.needs_rgb or record
     truth_goal = dock_goal(face, normal)
     flt = TargetFilter(FilterConfig())
@@ -526,6 +545,7 @@ def run_episode(dw: DockWorld, estimator_spec: str, seed: int, episode: int, pos
     hold_start, success, t_dock = None, False, None
     path, last_xy = 0.0, d.xpos[h.hull][:2].copy()
     ticks, with_estimate, adds, frames = 0, 0, [], []
+    last_accepted: float | None = None
     pos_err = head_err = float("nan")
     outcome = "timeout"
     clock = {"physics": 0.0, "camera": 0.0, "estimate": 0.0, "control": 0.0}
@@ -540,7 +560,10 @@ def run_episode(dw: DockWorld, estimator_spec: str, seed: int, episode: int, pos
             T_true = pose_label(d, h.camera, dw.prop.body)
             rgb, mask = _render(dw, need_rgb, estimator.needs_mask, t, water_rng, T_true)
             c1 = time.perf_counter()
-            T_est = estimator(Frame(rgb, mask, T_true, dw.camera.K, dw.camera.width, dw.camera.height))
+            prior = None
+            if estimator.takes_prior and last_accepted is not None and t - last_accepted <= cfg.tracking_age_s:
+                prior = dw.predicted_pose(flt, t)
+            T_est = estimator(Frame(rgb, mask, T_true, dw.camera.K, dw.camera.width, dw.camera.height, prior))
             c2 = time.perf_counter()
             clock["camera"] += c1 - c0
             clock["estimate"] += c2 - c1
@@ -553,7 +576,8 @@ def run_episode(dw: DockWorld, estimator_spec: str, seed: int, episode: int, pos
                 view = camera_view(d, h.camera)
                 f_w = view.to_world(T_est[:3, :3] @ dw.face_point + T_est[:3, 3])
                 n_w = view.R @ (T_est[:3, :3] @ dw.face_normal)
-                flt.update(np.array([*f_w, math.atan2(n_w[1], n_w[0])]), float(np.linalg.norm(T_est[:3, 3])), t)
+                if flt.update(np.array([*f_w, math.atan2(n_w[1], n_w[0])]), float(np.linalg.norm(T_est[:3, 3])), t):
+                    last_accepted = t
             if record:
                 frames.append(Tick(t, rgb, T_true, T_est, d.xpos[h.hull][:2].copy(), hull_yaw(d.xmat[h.hull].reshape(3, 3))))
             clock["control"] += time.perf_counter() - c2

@@ -40,6 +40,8 @@ class Frame:
     K: np.ndarray
     width: int
     height: int
+    #: the filter's predicted pose of the target in the camera while it tracks (None: not tracking)
+    prior: np.ndarray | None = None
 
     def in_view(self) -> bool:
         """Whether the target's centre is in front of the camera and inside the image."""
@@ -57,6 +59,7 @@ class Estimator:
     name = "none"
     needs_rgb = False
     needs_mask = False
+    takes_prior = False  # whether it uses Frame.prior
 
     def __call__(self, frame: Frame) -> np.ndarray | None:
         return None
@@ -142,21 +145,26 @@ class OracleEstimator(Estimator):
 class ModelEstimator(Estimator):
     needs_rgb = True
 
-    def __init__(self, folder: Path, obj_id: int, camera, device: str = "cpu"):
+    def __init__(self, folder: Path, obj_id: int, camera, device: str = "cpu", tracking: bool = True):
         from pvbench.pvnet.predict import Predictor
 
         self.predictor = Predictor(folder, device=device)
+        # tracking: while the filter holds a recent estimate its prediction places the crop and the
+        # whole-image pass is skipped (a two-stage model only)
+        self.takes_prior = bool(tracking) and self.predictor.crop is not None
         ids = [o.id for o in self.predictor.meta.objects]
         if obj_id not in ids:
             names = ", ".join(o.name for o in self.predictor.meta.objects)
             raise PvbenchError(f"--estimator {folder}: the model was trained on {names}, not on the docking target "
                                f"(id {obj_id}); train one on it (pvbench render --models dock --objects dock ...)")
-        self.name = f"{self.predictor.label}:{Path(folder).name}"
+        self.name = f"{self.predictor.label}:{Path(folder).name}" + ("" if self.takes_prior or
+                                                                     self.predictor.crop is None else ":no-tracking")
         self.obj_id, self.camera = obj_id, camera
 
     def __call__(self, frame: Frame) -> np.ndarray | None:
         self.last_timings_ms: dict[str, float] = {}
-        for p in self.predictor.predict(frame.rgb, self.camera):
+        prior = {self.obj_id: frame.prior} if self.takes_prior and frame.prior is not None else None
+        for p in self.predictor.predict(frame.rgb, self.camera, prior=prior):
             if p.obj_id == self.obj_id:
                 self.last_timings_ms = dict(p.timings_ms)
                 if p.has_pose:
@@ -165,7 +173,7 @@ class ModelEstimator(Estimator):
 
 
 def make_estimator(spec: str, *, obj_id: int, keypoints_3d: np.ndarray, points: np.ndarray, diameter: float,
-                   camera, pose_noise: float, rng: np.random.Generator, seed: int) -> Estimator:
+                   camera, pose_noise: float, rng: np.random.Generator, seed: int, tracking: bool = True) -> Estimator:
     """The estimator ``spec`` names: ``truth``, ``oracle``, ``none`` or a model folder."""
     if pose_noise and spec != "truth":
         raise PvbenchError("--pose-noise perturbs the simulator's truth; use it with --estimator truth")
@@ -179,4 +187,4 @@ def make_estimator(spec: str, *, obj_id: int, keypoints_3d: np.ndarray, points: 
     if not (folder / "checkpoint.pt").is_file():
         raise PvbenchError(f"--estimator {spec!r}: expected truth, oracle, none or a trained model folder "
                            f"(with checkpoint.pt); {folder} has none")
-    return ModelEstimator(folder, obj_id, camera)
+    return ModelEstimator(folder, obj_id, camera, tracking=tracking)
