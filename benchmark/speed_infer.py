@@ -17,6 +17,9 @@ threads; default 1 and 2: one thread stands in for a Pi-class board):
   the PNG file to the pose; the median and where it goes: decode,
   preprocess, network, voting (every pass's) and PnP; frames per second is
   1000 / the median total ms;
+* **tracking**: the same images with a pose prior (the label's pose, standing
+  in for a tracker's prediction, as the docking loop's filter gives one)
+  placing the crop, so the whole-image pass is skipped;
 * **network alone at 640x480** (one 1x3x480x640 pass, as a full-image model
   runs): the median ms and its frames per second.
 
@@ -24,8 +27,9 @@ Accuracy (2 threads): every target of each protocol (default ``lm``, ``lmo``,
 from ``$PVBENCH_WORKSPACE/protocols/<protocol>/<object>``) predicted with each
 runtime and scored as ``pvbench evaluate`` scores (ADD(-S) < 0.1 d, 2D
 projection < 5 px); the difference to ``torch-fp32``, and the median and
-largest distance between a runtime's keypoints and torch fp32's on the same
-images. An int8 model that loses more than :data:`INT8_ADD_TOLERANCE` points
+90th percentile of the largest distance between a runtime's keypoints and
+torch fp32's per target (a first pass that moves by a fraction of a pixel
+moves the crop, so single targets can differ by many pixels). An int8 model that loses more than :data:`INT8_ADD_TOLERANCE` points
 of ADD(-S) on a protocol is marked.
 
 Timings depend on the machine and its load (run nothing else beside it);
@@ -124,13 +128,13 @@ def _predictor(opts: InferBenchOptions, runtime: str, threads: int, files: dict[
     return Predictor(files[runtime], runtime="onnx", threads=threads)
 
 
-def _time_one(predictor, path: Path, camera) -> tuple[dict[str, float], Any]:
+def _time_one(predictor, path: Path, camera, prior=None) -> tuple[dict[str, float], Any]:
     from pvbench.dataset.images import read_rgb
 
     t0 = time.perf_counter()
     rgb = read_rgb(path)
     t1 = time.perf_counter()
-    pred = predictor.predict(rgb, camera)[0]
+    pred = predictor.predict(rgb, camera, prior=prior)[0]
     t2 = time.perf_counter()
     tm = pred.timings_ms
     out = {"decode": 1000 * (t1 - t0), "prepare": tm.get("prepare", 0.0), "network": tm.get("network", 0.0),
@@ -192,7 +196,8 @@ def measure(opts: InferBenchOptions) -> dict[str, Any]:
         raise PvbenchError(f"{opts.model}: bench infer times single-object models; this one predicts {meta.num_classes}")
     sets = _protocol_sets(opts, meta.objects[0].name)
     first = BopDataset(next(iter(sets.values())), "test")
-    timed = [(lab.rgb_path, lab.camera) for lab in first.labels[: opts.count + opts.warmup]]
+    timed = [(lab.rgb_path, lab.camera, {t.obj_id: t.T_m2c for t in lab.targets})
+             for lab in first.labels[: opts.count + opts.warmup]]
     result: dict[str, Any] = {"model": str(opts.model), "variant": meta.variant, "object": meta.objects[0].name,
                               "cpu": _cpu_name(), "load_average": os.getloadavg()[0], "torch": torch.__version__,
                               "timed_images": len(timed) - min(opts.warmup, len(timed) - 1), "rows": [],
@@ -214,13 +219,18 @@ def measure(opts: InferBenchOptions) -> dict[str, Any]:
             for runtime in opts.runtimes:
                 for threads in opts.threads:
                     p = _predictor(opts, runtime, threads, files)
-                    runs = [_time_one(p, path, cam)[0] for path, cam in timed]
-                    runs = runs[min(opts.warmup, len(runs) - 1):]
+                    skip = min(opts.warmup, len(timed) - 1)
+                    runs = [_time_one(p, path, cam)[0] for path, cam, _ in timed][skip:]
                     med = {k: float(np.median([r[k] for r in runs])) for k in (*STAGES, "total")}
+                    row = {"runtime": runtime, "threads": threads, "pipeline": p.pipeline,
+                           "fps": 1000.0 / med["total"], "ms": med}
+                    if p.crop is not None:  # tracking: a prior (here the label's pose) places the crop
+                        tracked = [_time_one(p, path, cam, prior)[0] for path, cam, prior in timed][skip:]
+                        row["tracking_ms"] = float(np.median([r["total"] for r in tracked]))
+                        row["tracking_fps"] = 1000.0 / row["tracking_ms"]
                     net640 = _network_640(p, 5)
-                    result["rows"].append({"runtime": runtime, "threads": threads, "pipeline": p.pipeline,
-                                           "fps": 1000.0 / med["total"], "ms": med,
-                                           "network_640x480_ms": net640, "network_640x480_fps": 1000.0 / net640})
+                    row.update(network_640x480_ms=net640, network_640x480_fps=1000.0 / net640)
+                    result["rows"].append(row)
             if opts.accuracy:
                 ref_kp: dict = {}
                 # torch fp32 first: the others' keypoints are compared with its
@@ -232,7 +242,7 @@ def measure(opts: InferBenchOptions) -> dict[str, Any]:
                     d = [float(np.nanmax(np.abs(kps[k] - ref_kp[k]))) for k in kps if k in ref_kp
                          and np.isfinite(kps[k] - ref_kp[k]).any()]
                     result["accuracy"][runtime] = {**acc, "keypoint_diff_px_median": float(np.median(d)) if d else None,
-                                                   "keypoint_diff_px_max": float(np.max(d)) if d else None}
+                                                   "keypoint_diff_px_p90": float(np.percentile(d, 90)) if d else None}
         finally:
             torch.set_num_threads(threads_before)
     base = result["accuracy"].get("torch-fp32")
@@ -265,21 +275,23 @@ def format_tables(result: dict[str, Any]) -> str:
              f"onnxruntime {result.get('onnxruntime', '-')}; medians over {result['timed_images']} images_",
              "",
              "| runtime | threads | end to end fps | total ms | decode | prepare | network | voting | PnP | "
-             "network alone at 640x480: ms (fps) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "tracking fps (ms) | network alone at 640x480: ms (fps) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
         m = r["ms"]
+        track = f"{r['tracking_fps']:.1f} ({r['tracking_ms']:.1f})" if "tracking_fps" in r else "-"
         lines.append(f"| {r['runtime']} | {r['threads']} | {r['fps']:.1f} | {m['total']:.1f} | {m['decode']:.1f} | "
-                     f"{m['prepare']:.1f} | {m['network']:.1f} | {m['voting']:.1f} | {m['pnp']:.1f} | "
+                     f"{m['prepare']:.1f} | {m['network']:.1f} | {m['voting']:.1f} | {m['pnp']:.1f} | {track} | "
                      f"{r['network_640x480_ms']:.0f} ({r['network_640x480_fps']:.1f}) |")
     pipeline = result["rows"][0]["pipeline"] if result["rows"] else "-"
-    lines += ["", f"_end to end: the model's own pipeline ({pipeline}); network: every pass's network time; "
-                  "voting: every pass's voting_"]
+    lines += ["", f"_end to end: the model's own pipeline ({pipeline}), file to pose; network: every pass's network "
+                  "time; voting: every pass's voting; tracking: the same with a pose prior placing the crop (here "
+                  "the label's pose, standing in for a tracker's prediction), so the whole-image pass is skipped_"]
     if result["accuracy"]:
         protos = list(next(iter(result["accuracy"].values())).keys())
         protos = [p for p in protos if isinstance(result["accuracy"][next(iter(result["accuracy"]))][p], dict)]
         head = "| runtime | " + " | ".join(f"{p} ADD(-S) % | {p} 2D proj. %" for p in protos) + \
-               " | keypoints vs torch fp32, median / max px |"
+               " | keypoints vs torch fp32, median / 90th percentile px |"
         lines += ["", "| " + " | ".join(["---"] * (1 + 2 * len(protos) + 1)) + " |"]
         lines[-1:] = [head, "|" + "---|" * (2 + 2 * len(protos))]
         for runtime, acc in result["accuracy"].items():
@@ -291,7 +303,7 @@ def format_tables(result: dict[str, Any]) -> str:
                 chp = f" ({a['proj_change']:+.1f})" if "proj_change" in a and runtime != "torch-fp32" else ""
                 cells += [f"{a['add']:.1f}{ch}{mark}", f"{a['proj']:.1f}{chp}"]
             kd = "-" if acc["keypoint_diff_px_median"] is None or runtime == "torch-fp32" else \
-                f"{acc['keypoint_diff_px_median']:.3f} / {acc['keypoint_diff_px_max']:.2f}"
+                f"{acc['keypoint_diff_px_median']:.3f} / {acc['keypoint_diff_px_p90']:.2f}"
             lines.append(f"| {runtime} | " + " | ".join(cells) + f" | {kd} |")
         n = {p: next(iter(result["accuracy"].values()))[p]["targets"] for p in protos}
         lines += ["", "_accuracy at the largest thread count, " + ", ".join(f"{p}: {n[p]} targets" for p in protos)

@@ -217,7 +217,7 @@ def test_bench_infer_times_every_runtime_and_scores_each(trained, tmp_path) -> N
     assert [r["runtime"] for r in result["rows"]] == ["torch-fp32", "torch-bf16", "onnx-fp32", "onnx-int8"]
     for r in result["rows"]:
         assert r["fps"] > 0 and r["pipeline"] == "two-stage" and r["network_640x480_ms"] > 0
-        assert r["ms"]["total"] >= r["ms"]["network"] > 0 and r["ms"]["decode"] > 0
+        assert r["ms"]["total"] >= r["ms"]["network"] > 0 and r["ms"]["decode"] > 0 and r["tracking_fps"] > 0
     acc = result["accuracy"]
     assert set(acc) == {"torch-fp32", "torch-bf16", "onnx-fp32", "onnx-int8"}
     assert acc["onnx-fp32"]["lm"]["targets"] == acc["torch-fp32"]["lm"]["targets"] == 12
