@@ -7,7 +7,7 @@
 # study (scripts/dock_benchmark.sh) with the three models beside truth, oracle
 # and none. A finished dataset or model is kept, an interrupted one resumed.
 #
-#   bash scripts/dock_models.sh                      # about 2 hours on 2 cores
+#   bash scripts/dock_models.sh                      # about 2.5 hours on 2 cores
 #   COUNT=8 PROFILE=tiny EPISODES=2 ENVS=land PVBENCH_WORKSPACE=/tmp/d bash scripts/dock_models.sh   # smoke run
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -41,7 +41,9 @@ for p in "${parts[@]}"; do data_args+=(--data "$p"); done
 train "$MODELS_DIR/pvnet-dock-$PROFILE" --variant pvnet "${data_args[@]}"
 train "$MODELS_DIR/pvnet-vc-dock-$PROFILE" --variant pvnet-vc "${data_args[@]}" --strategy vc-head \
   --init-from "$MODELS_DIR/pvnet-dock-$PROFILE" --steps "$VC_STEPS"
+# the study of the first two before the longest training, so that a stopped run has their rows
+MODELS="$MODELS_DIR/pvnet-dock-$PROFILE,$MODELS_DIR/pvnet-vc-dock-$PROFILE" \
+  EPISODES=${EPISODES:-30} bash scripts/dock_benchmark.sh
 train "$MODELS_DIR/cos-pvnet-dock-$PROFILE" --variant cos-pvnet "${data_args[@]}"
-
 MODELS="$MODELS_DIR/pvnet-dock-$PROFILE,$MODELS_DIR/pvnet-vc-dock-$PROFILE,$MODELS_DIR/cos-pvnet-dock-$PROFILE" \
   EPISODES=${EPISODES:-30} bash scripts/dock_benchmark.sh
