@@ -292,8 +292,7 @@ def format_tables(result: dict[str, Any]) -> str:
         protos = [p for p in protos if isinstance(result["accuracy"][next(iter(result["accuracy"]))][p], dict)]
         head = "| runtime | " + " | ".join(f"{p} ADD(-S) % | {p} 2D proj. %" for p in protos) + \
                " | keypoints vs torch fp32, median / 90th percentile px |"
-        lines += ["", "| " + " | ".join(["---"] * (1 + 2 * len(protos) + 1)) + " |"]
-        lines[-1:] = [head, "|" + "---|" * (2 + 2 * len(protos))]
+        lines += ["", head, "|" + "---|" * (2 + 2 * len(protos))]
         for runtime, acc in result["accuracy"].items():
             cells = []
             for p in protos:
@@ -317,10 +316,8 @@ def run(opts: InferBenchOptions) -> dict[str, Any]:
     result = measure(opts)
     print(format_tables(result))
     if opts.json:
-        opts.json.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=opts.json.parent, suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            json.dump(result, f, indent=2)
-        os.replace(tmp, opts.json)
+        from pvbench.dataset.atomic import atomic_write_text
+
+        atomic_write_text(opts.json, json.dumps(result, indent=2) + "\n")
         print(f"wrote {opts.json}")
     return result
