@@ -13,6 +13,7 @@ is evaluated, unless ``protocols`` names more.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -201,6 +202,8 @@ def evaluate_protocols(
     pixel_filter: str | None = None,
     pipeline: str = "auto",
     also_filters: Sequence[str] = ("plain",),
+    executor: str = "local",
+    ray_address: str | None = None,
 ) -> EvaluationSummary:
     """Score the trained models (and the oracle) on the protocols; write the results.
 
@@ -231,6 +234,10 @@ def evaluate_protocols(
             trained on object-centric crops), ``"two-stage"`` or ``"full"``
             (:class:`~pvbench.pvnet.predict.Predictor`); a pipeline other
             than the model's own is labelled ``:pipeline``.
+        executor, ray_address: ``"ray"`` scores each model and the oracle on
+            each protocol and object as one Ray task (on the cluster at
+            ``ray_address``, or a local instance with ``workers`` CPUs); the
+            results file is the same as a local run's (timings aside).
 
     Raises:
         PvbenchError: bad names or numbers, no model, nothing to evaluate.
@@ -253,13 +260,27 @@ def evaluate_protocols(
     explicit = bool(protocols) and bool(objects)
     all_rows: list[dict] = []
     skipped: list[str] = []
+    if executor not in ("local", "ray"):
+        raise PvbenchError(f"--executor must be local or ray, got {executor!r}")
+    if executor == "ray":
+        from pvbench.ray_support import check_reachable, import_ray
+
+        import_ray()
+        if ray_address:
+            check_reachable(ray_address)
+    jobs: list[_Job] = []
     for protocol in selected:
         if protocol.scene != "object" and not _scene_available(protocol.scene):
             skipped.append(f"{protocol.name} (the {protocol.scene} scene is not available)")
             continue
-        all_rows += _evaluate_protocol(protocol, chosen, models, explicit, skipped, count=count, root=root, out=out,
-                                       device=device, oracle=oracle, overlays=overlays, workers=workers,
-                                       backend=backend, rerender=rerender, filters=filters, pipeline=pipeline)
+        jobs += _protocol_jobs(protocol, chosen, models, explicit, skipped, count=count, root=root, workers=workers,
+                               backend=backend, rerender=rerender)
+    kw = dict(oracle=oracle, count=count, out=out, device=device, overlays=overlays, filters=filters, pipeline=pipeline)
+    if executor == "ray":
+        all_rows = _run_jobs_on_ray(jobs, ray_address, workers, **kw)
+    else:
+        for job in jobs:
+            all_rows += _run_job(job, None, **kw)
     if not all_rows:
         raise PvbenchError("nothing was evaluated: " + ("; ".join(skipped) or "no protocol applies to the trained objects"))
     rows = pd.DataFrame(all_rows)
@@ -272,12 +293,22 @@ def evaluate_protocols(
     return EvaluationSummary(rows, path, bop_files, skipped, notes)
 
 
-def _evaluate_protocol(protocol: Protocol, objects: list[str], models: list[_Model], explicit: bool,
-                       skipped: list[str], *, count: int | None, root: Path, out: Path, device: str | None,
-                       oracle: bool, overlays: int, workers: int, backend: str, rerender: bool,
-                       filters: tuple[str | None, tuple[str, ...]] = (None, ()), pipeline: str = "auto") -> list[dict]:
-    """Rows of every chosen object under one protocol (``skipped`` gets what does not apply)."""
-    from pvbench.benchmark.evaluate import evaluate
+@dataclass(frozen=True)
+class _Job:
+    """One object under one protocol: its test set and the models to score on it."""
+
+    protocol: str
+    reference: str | None
+    data_root: Path
+    data_split: str
+    obj_id: int
+    models: tuple[tuple[str, str, Path], ...]  # (variant, model name, folder)
+
+
+def _protocol_jobs(protocol: Protocol, objects: list[str], models: list[_Model], explicit: bool,
+                   skipped: list[str], *, count: int | None, root: Path, workers: int, backend: str,
+                   rerender: bool) -> list[_Job]:
+    """The jobs of every chosen object under one protocol, its test sets rendered (``skipped`` gets what does not apply)."""
     from pvbench.dataset.reader import BopDataset
     from pvbench.objects import LINEMOD_IDS
 
@@ -285,7 +316,7 @@ def _evaluate_protocol(protocol: Protocol, objects: list[str], models: list[_Mod
     if protocol.is_real:
         real = BopDataset(protocol.bop_dir, protocol.bop_split)
         present = {real.models.info(i).name: i for i in real.object_ids()}
-    rows: list[dict] = []
+    jobs: list[_Job] = []
     for obj in objects:
         obj_id = LINEMOD_IDS.get(obj) or next(m.ids[obj] for m in models if obj in m.ids)
         if protocol.is_real:
@@ -294,17 +325,61 @@ def _evaluate_protocol(protocol: Protocol, objects: list[str], models: list[_Mod
                     raise PvbenchError(f"{protocol.bop_dir} has no {obj}; it contains: {', '.join(sorted(present))}")
                 skipped.append(f"{protocol.name}/{obj} (not in the dataset)")
                 continue
-            data = real
+            data_root, split = Path(protocol.bop_dir), protocol.bop_split
         else:
             if obj not in protocol.objects:
                 if explicit:
                     protocol.check_object(obj)  # raises with the list of the protocol's objects
                 skipped.append(f"{protocol.name}/{obj} (not in the protocol)")
                 continue
-            folder = _render_protocol_set(protocol, obj, obj_id, count or protocol.count, root, workers, backend, rerender)
-            data = BopDataset(folder, "test")
-        predictors = [(m.variant, m.folder.name, p) for m in models if obj in m.objects
-                      for p in _predictors(m.folder, device, *filters, pipeline=pipeline)]
-        rows += evaluate(data, obj_id, protocol.name, predictors, oracle=oracle, count=count, results_dir=out,
-                         overlays=overlays, reference=protocol.reference_dataset)
-    return rows
+            data_root = _render_protocol_set(protocol, obj, obj_id, count or protocol.count, root, workers, backend,
+                                             rerender)
+            split = "test"
+        jobs.append(_Job(protocol.name, protocol.reference_dataset, data_root, split, obj_id,
+                         tuple((m.variant, m.folder.name, m.folder) for m in models if obj in m.objects)))
+    return jobs
+
+
+def _run_job(job: _Job, model: tuple[str, str, Path] | None, *, oracle: bool, count: int | None, out: Path,
+             device: str | None, overlays: int, filters: tuple[str | None, tuple[str, ...]], pipeline: str,
+             progress: bool = True) -> list[dict]:
+    """The rows of ``job``: every one of its models (``model`` None) or that one model, and the oracle if asked."""
+    from pvbench.benchmark.evaluate import evaluate
+    from pvbench.dataset.reader import BopDataset
+
+    data = BopDataset(job.data_root, job.data_split)
+    chosen = job.models if model is None else (model,)
+    predictors = [(variant, name, p) for variant, name, folder in chosen
+                  for p in _predictors(folder, device, *filters, pipeline=pipeline)]
+    return evaluate(data, job.obj_id, job.protocol, predictors, oracle=oracle, count=count, results_dir=out,
+                    overlays=overlays, reference=job.reference, progress=progress)
+
+
+def _run_jobs_on_ray(jobs: list[_Job], address: str | None, cpus: int, **kw) -> list[dict]:
+    """Every (job, model) pair and each job's oracle as a Ray task; the rows in the local run's order.
+
+    The tasks read the test sets and models from their paths and write their
+    overlays into the results folder, so every node must see the workspace (one
+    machine, or a shared filesystem); the results file is written by the caller.
+    """
+    from pvbench.ray_support import session
+
+    with session(address, cpus) as ray:
+        task = ray.remote(num_cpus=1, max_retries=3)(_run_job)
+        refs = []
+        for job in jobs:  # per job: each model, then the oracle, as the local run orders them
+            per = [task.remote(job, m, **{**kw, "oracle": False}, progress=False) for m in job.models]
+            if kw["oracle"]:
+                per.append(task.remote(dataclasses.replace(job, models=()), None, **kw, progress=False))
+            refs.append(per)
+        rows: list[dict] = []
+        for per_job in refs:
+            for ref in per_job:
+                try:
+                    rows += ray.get(ref)
+                except ray.exceptions.RayError as exc:
+                    cause = getattr(exc, "cause", None)
+                    if isinstance(cause, PvbenchError):
+                        raise cause from None
+                    raise PvbenchError(f"a Ray evaluation task failed: {exc}") from None
+        return rows

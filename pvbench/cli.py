@@ -42,6 +42,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(argv)
     args = parser.parse_args(argv)
+    args._argv = argv  # the command line as given (`train --ddp N` relaunches it under torchrun)
     module = importlib.import_module(args._module)
     try:
         return int(module.run(args) or 0)

@@ -10,6 +10,7 @@ due, and on an interrupt between two updates.
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ from pvbench.progress import Progress
 from .data import PoseDataset, batch_vector_field
 from .determinism import epoch_batches
 from .device import resolve_amp
+from .distributed import mean_over_ranks
 from .losses import total_loss
 from .profiles import Profile
 from .records import LOSS_TERMS
@@ -91,12 +93,18 @@ class StepBatches:
     (:func:`~pvbench.pvnet.determinism.epoch_batches`), so a resumed run sees the
     batches it would have seen. Each batch is a list of ``(epoch, index)`` keys
     (see :meth:`PoseDataset.__getitem__`): the draws do not depend on which
-    process loads them or when.
+    process loads them or when. With ``world`` data-parallel processes, process
+    ``rank`` gets the ``rank``-th contiguous ``1/world`` of each batch.
     """
 
-    def __init__(self, n: int, batch_size: int, seed: int, steps_per_epoch: int, start: int, total: int) -> None:
+    def __init__(self, n: int, batch_size: int, seed: int, steps_per_epoch: int, start: int, total: int,
+                 rank: int = 0, world: int = 1) -> None:
+        if batch_size % world:
+            raise PvbenchError(f"--ddp: the batch of {batch_size} images does not split over {world} processes; "
+                               f"choose a --batch-size that {world} divides")
         self.n, self.batch_size, self.seed = n, batch_size, seed
         self.steps_per_epoch, self.start, self.total = steps_per_epoch, start, total
+        self.rank, self.world = rank, world
 
     def __len__(self) -> int:
         return max(0, self.total - self.start)
@@ -108,7 +116,8 @@ class StepBatches:
             for batch in epoch_batches(self.n, self.batch_size, self.seed, epoch)[offset:]:
                 if step >= self.total:
                     return
-                yield [(epoch, i) for i in batch]
+                share = len(batch) // self.world  # data-parallel: this process's contiguous part
+                yield [(epoch, i) for i in batch[self.rank * share:(self.rank + 1) * share]]
                 step += 1
 
 
@@ -116,15 +125,19 @@ class TrainingLoop:
     """The optimisation loop: batches, steps, the log and the checkpoints."""
 
     def __init__(self, settings: LoopSettings, model: nn.Module, optimizer: torch.optim.Optimizer,
-                 dataset: PoseDataset, ema: nn.Module | None = None) -> None:
+                 dataset: PoseDataset, ema: nn.Module | None = None, dist=None, net: nn.Module | None = None) -> None:
         self.s, self.model, self.optimizer, self.dataset = settings, model, optimizer, dataset
+        self.dist = dist  # a DistContext in data-parallel training, else None
+        self.net = net if net is not None else model  # what runs forward (the DDP wrapper of ``model``)
         self.ema = ema  # torch.optim.swa_utils.AveragedModel, updated after every step
         self.use_bf16 = resolve_amp(settings.profile.amp, settings.device)
         self.step = 0
 
     def _batches(self, start: int) -> Iterator[tuple[int, dict[str, Tensor]]]:
         s = self.s
-        batches = StepBatches(len(self.dataset), s.batch_size, s.seed, s.steps_per_epoch, start, s.total_steps)
+        rank, world = (self.dist.rank, self.dist.world) if self.dist is not None else (0, 1)
+        batches = StepBatches(len(self.dataset), s.batch_size, s.seed, s.steps_per_epoch, start, s.total_steps,
+                              rank, world)
         workers = s.profile.num_workers
         # one loader for the whole run: its workers (and their decoded-image caches)
         # live as long as the run, preparing the next batches while the model steps
@@ -147,7 +160,7 @@ class TrainingLoop:
             group["lr"] = lr
         set_train_mode(self.model, s.trainable)
         with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.use_bf16):
-            outputs = self.model(image)
+            outputs = self.net(image)
         outputs = {k: v.float() for k, v in outputs.items()}
         weights = e_weight_at(s.loss_weights, s.profile, step, s.total_steps)
         terms = total_loss(s.variant, outputs, labels, weights, vector_beta=s.profile.vector_beta, **s.loss_options)
@@ -159,7 +172,8 @@ class TrainingLoop:
         self.optimizer.step()
         if self.ema is not None:
             self.ema.update_parameters(self.model)
-        return {k: float(v.detach()) for k, v in terms.items()} | {"lr": lr}
+        values = mean_over_ranks({k: float(v.detach()) for k, v in terms.items()}, self.dist)
+        return values | {"lr": lr}
 
     def _due(self) -> bool:
         """Whether a checkpoint is due after the current step."""
@@ -169,7 +183,10 @@ class TrainingLoop:
     def run(self, start: int, save: Callable[[int], None]) -> int:
         """Train from step ``start`` to the end, saving with ``save(step)``; returns the number of images seen."""
         self.step = start
-        progress = Progress(self.s.total_steps, self.s.title, unit="step", initial=start, enabled=self.s.progress)
+        main = self.dist is None or self.dist.is_main  # data-parallel: rank 0 alone logs and reports
+        world = 1 if self.dist is None else self.dist.world
+        progress = Progress(self.s.total_steps, self.s.title, unit="step", initial=start,
+                            enabled=self.s.progress if main else False)
         smooth: dict[str, float] = {}
         images = 0
         t_prev = time.perf_counter()
@@ -177,14 +194,14 @@ class TrainingLoop:
         in_update = False
         _STOP["requested"], _STOP["running"] = False, True
         try:
-            with open(self.s.log_path, "a") as log:
+            with (open(self.s.log_path, "a") if main else open(os.devnull, "w")) as log:
                 for epoch, batch in self._batches(start):
                     in_update = True
                     values = self._step(batch, self.step)
                     self.step += 1
                     in_update = False
                     now = time.perf_counter()
-                    n = int(batch["image"].shape[0])
+                    n = int(batch["image"].shape[0]) * world
                     images += n
                     ips = n / max(now - t_prev, 1e-9)
                     t_prev = now

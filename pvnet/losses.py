@@ -111,6 +111,11 @@ def _weights(mask: Tensor, like: Tensor) -> Tensor:
     return mask.to(like.dtype)
 
 
+#: the pixel count a pixel-averaged loss divides by, from the batch's own; data-parallel training
+#: makes it the count over every process's shard (:func:`pvbench.pvnet.distributed.global_pixel_counts`)
+PIXEL_COUNT = None
+
+
 def _masked_pixel_mean(per_pixel: Tensor, mask: Tensor) -> Tensor:
     """``sum(per_pixel * mask) / sum(mask)``, 0 when the mask is empty.
 
@@ -119,7 +124,10 @@ def _masked_pixel_mean(per_pixel: Tensor, mask: Tensor) -> Tensor:
         mask: ``(B, H, W)`` bool or float.
     """
     w = _weights(mask, per_pixel)
-    return (per_pixel * w).sum() / w.sum().clamp_min(_EPS)
+    count = w.sum()
+    if PIXEL_COUNT is not None:
+        count = PIXEL_COUNT(count)
+    return (per_pixel * w).sum() / count.clamp_min(_EPS)
 
 
 def vector_loss(

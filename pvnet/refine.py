@@ -42,11 +42,14 @@ def _solve_step(h: Tensor, S: Tensor, count: Tensor) -> Tensor:
     return torch.where(good.unsqueeze(1), h + delta, h)
 
 
-def refine(h: Tensor, pool: Pool, tan_t: float, iterations: int, rho: Tensor | None) -> tuple[Tensor, Tensor]:
+def refine(h: Tensor, pool: Pool, tan_t: float, iterations: int, rho: Tensor | None,
+           distance_power: float = 0.0, min_distance: float = 1.0) -> tuple[Tensor, Tensor]:
     """Least-squares refinement of ``h (K, 2)`` float64 over the rays of ``pool``.
 
-    Each iteration takes the inliers of the current estimate (weights 1, or the
-    distance-filter kernel of width ``rho (K, 1, 1)`` px) and the step ``delta``
+    Each iteration takes the inliers of the current estimate (weights
+    ``max(|h - p|, min_distance) ** -distance_power``: 0 gives PVNet's plain
+    perpendicular distances, 2 squared angles; times the distance-filter kernel
+    of width ``rho (K, 1, 1)`` px where given) and the step ``delta``
     minimising ``sum_p w_p (n_p . (h + delta - p))^2``, ``n_p = (vy, -vx)`` the
     unit normal of ray ``p``: ``N delta = b``, ``N = sum w n n^T``,
     ``b = -sum w n c_p`` with the residual ``c_p = (h - p) x v_p = n_p . (h - p)``.
@@ -68,7 +71,8 @@ def refine(h: Tensor, pool: Pool, tan_t: float, iterations: int, rho: Tensor | N
         hy = h[:, 1:].to(torch.float32)
         dx = hx - pool.xs
         dy = hy - pool.ys
-        d = torch.hypot(dx, dy) if (rho is not None and iterations > 0) else None
+        need_d = iterations > 0 and (rho is not None or distance_power > 0)
+        d = torch.hypot(dx, dy) if need_d else None
         cross = torch.mul(dx, vy, out=pool.V[:, 2])
         cross.addcmul_(dy, vx, value=-1.0)  # (h - p) x v
         dot = dx.mul_(vx).addcmul_(dy, vy)  # (h - p) . v
@@ -76,7 +80,9 @@ def refine(h: Tensor, pool: Pool, tan_t: float, iterations: int, rho: Tensor | N
         count = w.sum(1)
         if iterations == 0:
             break
-        if d is not None:
+        if d is not None and distance_power > 0:  # angular residuals: |n . (h - p)| / |h - p|
+            w.mul_(d.clamp_min(min_distance).pow_(-distance_power))
+        if d is not None and rho is not None:
             if pool.okf is not None:
                 d.add_((1.0 - pool.okf) * 1e30)
             w.mul_(kernel(d, rho.view(-1, 1)))

@@ -58,6 +58,7 @@ from .checkpoint import (
     load_state_checked,
     save_checkpoint,
 )
+from . import distributed
 from .crops import CropSpec, first_pass_scale
 from .pretrain import encoder_record, load_encoder
 from .data import AugmentConfig, InputSpec, PoseDataset
@@ -162,6 +163,7 @@ class TrainResult:
         device: where it trained.
         deviations: where the run departs from its profile's source (e.g. the
             ``paper`` profile without ImageNet weights); empty when none.
+        rank, world: this process and the number of data-parallel processes (0, 1: one process).
     """
 
     out_dir: Path
@@ -176,6 +178,8 @@ class TrainResult:
     images_per_s: float
     device: str
     deviations: tuple[str, ...] = ()
+    rank: int = 0
+    world: int = 1
 
 
 # --- helpers -----------------------------------------------------------------------------------
@@ -485,11 +489,15 @@ def _build_model(opts: TrainOptions, setup: _Setup, resuming: bool) -> tuple[nn.
 
 
 def _restore(model: nn.Module, optimizer: torch.optim.Optimizer, state: LoadedCheckpoint | None,
-             setup: _Setup, ema: nn.Module | None = None) -> tuple[int, float]:
-    """Load a resumed run's weights, optimizer and log (or start an empty log); ``(start step, elapsed s)``."""
+             setup: _Setup, ema: nn.Module | None = None, write: bool = True) -> tuple[int, float]:
+    """Load a resumed run's weights, optimizer and log (or start an empty log); ``(start step, elapsed s)``.
+
+    ``write`` False (data-parallel ranks other than 0): load, but leave the folder and the log alone.
+    """
     if state is None:
-        setup.out.mkdir(parents=True, exist_ok=True)
-        rewrite_log(setup.log, [])
+        if write:
+            setup.out.mkdir(parents=True, exist_ok=True)
+            rewrite_log(setup.log, [])
         return 0, 0.0
     if ema is not None:
         if state.trained_state is None:
@@ -505,7 +513,8 @@ def _restore(model: nn.Module, optimizer: torch.optim.Optimizer, state: LoadedCh
         except (ValueError, KeyError, RuntimeError) as exc:
             raise PvbenchError(f"{setup.checkpoint}: optimizer state does not fit: {exc}") from None
     start_step = state.meta.step
-    rewrite_log(setup.log, read_log(setup.log, up_to=start_step))
+    if write:
+        rewrite_log(setup.log, read_log(setup.log, up_to=start_step))
     return start_step, state.meta.elapsed_s
 
 
@@ -558,37 +567,58 @@ def train(opts: TrainOptions) -> TrainResult:
             (without ``resume`` or ``overwrite``), or a loss that is not finite.
     """
     setup = _setup(opts)
-    resume_state = _resume_state(opts, setup)
-    with deterministic_mode(opts.deterministic, setup.device):
-        model, init_meta = _build_model(opts, setup, resuming=resume_state is not None)
-        params = [p for p in model.parameters() if p.requires_grad]
-        # torch's fused Adam: one kernel over all parameters (CPU and CUDA), a third of
-        # the per-tensor loop's time on 2 cores; a resumed run keeps its saved setting
-        optimizer = torch.optim.Adam(params, lr=setup.profile.lr, weight_decay=setup.profile.weight_decay,
-                                     fused=setup.device.type in ("cpu", "cuda"))
-        ema = weight_average(model, setup.profile.ema_decay)
-        start_step, elapsed_before = _restore(model, optimizer, resume_state, setup, ema)
-        deviations = run_deviations(opts, setup.profile)
-        _note_deviations(setup.log, deviations)
-        loop = TrainingLoop(_loop_settings(opts, setup), model, optimizer, setup.dataset, ema)
-        t_start = time.perf_counter()
+    ctx = distributed.from_environment(setup.device)  # launched by torchrun: one process of a data-parallel group
+    main = ctx is None or ctx.is_main
+    try:
+        resume_state = _resume_state(opts, setup)
+        with deterministic_mode(opts.deterministic, setup.device):
+            model, init_meta = _build_model(opts, setup, resuming=resume_state is not None)
+            if ctx is not None:
+                model = distributed.convert_batchnorm(model, setup.device)
+            params = [p for p in model.parameters() if p.requires_grad]
+            # torch's fused Adam: one kernel over all parameters (CPU and CUDA), a third of
+            # the per-tensor loop's time on 2 cores; a resumed run keeps its saved setting
+            optimizer = torch.optim.Adam(params, lr=setup.profile.lr, weight_decay=setup.profile.weight_decay,
+                                         fused=setup.device.type in ("cpu", "cuda"))
+            ema = weight_average(model, setup.profile.ema_decay)
+            start_step, elapsed_before = _restore(model, optimizer, resume_state, setup, ema, write=main)
+            deviations = run_deviations(opts, setup.profile)
+            if main:
+                _note_deviations(setup.log, deviations)
+            net = None
+            if ctx is not None:
+                from torch.nn.parallel import DistributedDataParallel
 
-        def save(step: int) -> None:
-            meta = _meta(opts, setup, init_meta, step, elapsed_before + time.perf_counter() - t_start)
-            if ema is None:
-                save_checkpoint(setup.checkpoint, model, meta, optimizer)
-            else:
-                save_checkpoint(setup.checkpoint, ema.module, meta, optimizer, trained=model)
-            write_description(setup.out, meta, setup.profile, setup.log, setup.device)
+                ids = [torch.cuda.current_device()] if setup.device.type == "cuda" else None
+                net = DistributedDataParallel(model, device_ids=ids)
+                distributed.barrier()  # rank 0 has set the folder up before any rank steps
+            loop = TrainingLoop(_loop_settings(opts, setup), model, optimizer, setup.dataset, ema, dist=ctx, net=net)
+            t_start = time.perf_counter()
 
-        images = loop.run(start_step, save)
-        wall = time.perf_counter() - t_start
+            def save(step: int) -> None:
+                if not main:
+                    return
+                meta = _meta(opts, setup, init_meta, step, elapsed_before + time.perf_counter() - t_start)
+                if ema is None:
+                    save_checkpoint(setup.checkpoint, model, meta, optimizer)
+                else:
+                    save_checkpoint(setup.checkpoint, ema.module, meta, optimizer, trained=model)
+                write_description(setup.out, meta, setup.profile, setup.log, setup.device)
+
+            with distributed.global_pixel_counts(ctx):
+                images = loop.run(start_step, save)
+            wall = time.perf_counter() - t_start
+    except BaseException:
+        distributed.shutdown(ctx, wait=False)  # no barrier: the other ranks may never reach it
+        raise
+    distributed.shutdown(ctx)
     records = read_log(setup.log)
     return TrainResult(
         out_dir=setup.out, checkpoint=setup.checkpoint, log=setup.log, start_step=start_step,
         steps=max(start_step, loop.step), total_steps=setup.total_steps, initial_losses=mean_terms(records[:5]),
         final_losses=mean_terms(records[-5:]), wall_s=wall, images_per_s=images / wall if wall > 0 else 0.0,
-        device=str(setup.device), deviations=tuple(deviations),
+        device=str(setup.device), deviations=tuple(deviations), rank=0 if ctx is None else ctx.rank,
+        world=1 if ctx is None else ctx.world,
     )
 
 

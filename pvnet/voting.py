@@ -42,8 +42,9 @@ The algorithm (PVNet, Peng et al. CVPR 2019)
    ``1 - (1 - w^2)^n >= confidence`` for every keypoint, or after
    ``max_rounds``. Ties between equal scores go to the first-drawn hypothesis.
 5. Refinement (:mod:`pvbench.pvnet.refine`): the point minimising the
-   (weighted) sum of squared perpendicular distances to the rays of the current
-   inliers, ``refine_iterations - 1`` steps on the scoring sample, then the
+   weighted sum of squared perpendicular distances to the rays of the current
+   inliers, each weighed by ``|h - p| ** -refine_distance_power`` (2: squared
+   angles; 0: PVNet's plain distances), ``refine_iterations - 1`` steps on the scoring sample, then the
    last one on the whole pool. The result is ``mean``.
 6. Distribution, for uncertainty-driven PnP: the 2x2 covariance of all scored
    hypotheses around ``mean``, each weighted by its score; hypotheses scoring
@@ -111,6 +112,15 @@ class VotingConfig:
             sample, the last on the pool. 1 (default) is PVNet's single step;
             0 keeps the winning hypothesis. More steps amplify the inward bias
             that ray intersections have for keypoints outside the mask.
+        refine_distance_power: the least-squares steps weigh each inlier ray by
+            ``max(|h - p|, 1 px) ** -power``. 0 is PVNet's sum of squared
+            perpendicular distances, which a far pixel's small angular error
+            dominates and which is smallest for points pulled towards the
+            pixels (keypoints too close to the object, poses too far away);
+            2 (default) makes the residuals angles, the error the network
+            makes: on synthetic fields with 5 / 10 degrees of noise the median
+            error falls from 0.86 / 1.15 px to 0.32 / 0.86, and the depth bias
+            of the benchmark's models from +2.4% to +0.9% (docs/voting.md).
         parallel_eps: a pair of rays whose unit vectors' cross product is at
             most this makes no hypothesis.
         cov_min_score_ratio: hypotheses scoring under this fraction of the best
@@ -138,6 +148,7 @@ class VotingConfig:
     max_rounds: int = 20
     min_pixels: int = 5
     refine_iterations: int = 1
+    refine_distance_power: float = 2.0
     parallel_eps: float = 1e-6
     cov_min_score_ratio: float = 0.5
     vc_conf_threshold: float = 0.5
@@ -173,6 +184,9 @@ class VotingConfig:
             )
         if not (math.isfinite(self.parallel_eps) and self.parallel_eps >= 0):
             raise PvbenchError(f"voting config 'parallel_eps' must be >= 0, got {self.parallel_eps!r}")
+        if not (isinstance(self.refine_distance_power, (int, float)) and math.isfinite(self.refine_distance_power)
+                and 0.0 <= self.refine_distance_power <= 4.0):
+            raise PvbenchError(f"voting config 'refine_distance_power' must be in [0, 4], got {self.refine_distance_power!r}")
         if not (math.isfinite(self.df_sigma_scale) and self.df_sigma_scale > 0):
             raise PvbenchError(f"voting config 'df_sigma_scale' must be positive, got {self.df_sigma_scale!r}")
         if not (isinstance(self.conf_keep_fraction, (int, float)) and 0.0 <= self.conf_keep_fraction <= 1.0):
@@ -396,8 +410,9 @@ def _refined_mean(
         Vs = sample.vx.new_empty(k, 3, P)
         Vs[:, 0], Vs[:, 1] = sample.vx, sample.vy
         on_sample = Pool(sample.px, sample.py, Vs, None if pool.okf is None else sample.okf)
-        h0, _ = refine(h0, on_sample, tan_t, config.refine_iterations - 1, rho)
-    return refine(h0, Pool(pool.xs, pool.ys, pool.V, pool.okf), tan_t, min(config.refine_iterations, 1), rho)
+        h0, _ = refine(h0, on_sample, tan_t, config.refine_iterations - 1, rho, config.refine_distance_power)
+    return refine(h0, Pool(pool.xs, pool.ys, pool.V, pool.okf), tan_t, min(config.refine_iterations, 1), rho,
+                  config.refine_distance_power)
 
 
 def _found_votes(

@@ -8,6 +8,14 @@ their time). Memory: one worker process renders ``--renders`` images (500)
 without writing; its resident set size is sampled every 50, and the growth
 after the first 50 is reported, for every backend available.
 
+``--executor ray`` times, at each worker count, local workers and then Ray
+tasks on a local Ray instance of that many CPUs, with the files written by
+the driver (the default) and by the tasks into the folder (``shared``). The
+instance is started before the clock starts, as a user's cluster would be
+running (its start-up is reported apart); the Ray workers' process start and
+scene building are timed, as the local workers' are. The overhead is
+``1 - ray / local`` images per second, end to end and steady.
+
 ``--scene robot`` times the MuJoCo robot scene instead, in every environment
 of ``--env`` (land, surface, underwater), with the same target, occluders and
 workers; its memory run (unless ``--skip-memory``) uses the first environment
@@ -51,6 +59,7 @@ class RenderBenchOptions:
     antialias: str = "msaa"
     scene: str = "object"
     env: tuple[str, ...] = ("land", "surface", "underwater")
+    executor: str = "local"
 
 
 def bench_config(scene: str = "object", env: str = "land", antialias: str = "msaa"):
@@ -62,13 +71,13 @@ def bench_config(scene: str = "object", env: str = "land", antialias: str = "msa
 
 
 def throughput(count: int, workers: int, backend: str, scene: str = "object", env: str = "land",
-               antialias: str = "msaa") -> dict:
+               antialias: str = "msaa", executor: str = "local", ray_files: str = "driver") -> dict:
     from pvbench.render.generate import RenderJob, run
 
     stamps: list[float] = []
     with tempfile.TemporaryDirectory(prefix="pvbench-bench-") as tmp:
         job = RenderJob(bench_config(scene, env, antialias), Path(tmp) / "ds", {"train": count}, workers, backend, progress=False,
-                        on_image=lambda: stamps.append(time.perf_counter()))
+                        on_image=lambda: stamps.append(time.perf_counter()), executor=executor, ray_files=ray_files)
         t0 = time.perf_counter()
         run(job)
         total = time.perf_counter() - t0
@@ -79,7 +88,33 @@ def throughput(count: int, workers: int, backend: str, scene: str = "object", en
            "steady_images_per_s": round(steady, 2), "bytes_per_image": int(size / count)}
     if scene != "object":
         out = {"scene": scene, "env": env, **out}
+    if executor != "local":
+        out = {"executor": executor, "files": ray_files, **out}
     return out
+
+
+def _run_ray(args: RenderBenchOptions, info: dict, worker_counts: list[int], result: dict) -> None:
+    """``--executor ray``: local workers, then Ray (driver-written and task-written files), per worker count."""
+    from pvbench.ray_support import session
+
+    print(f"{'workers':>7} {'executor':>16} {'img/s':>7} {'steady img/s':>13} {'overhead':>9} {'steady overhead':>16}")
+    result["ray"] = []
+    for w in worker_counts:
+        local = throughput(args.count, w, info["backend"], antialias=args.antialias)
+        print(f"{w:7d} {'local':>16} {local['images_per_s']:7.1f} {local['steady_images_per_s']:13.1f}")
+        t0 = time.perf_counter()
+        with session(None, w):
+            start_s = time.perf_counter() - t0
+            for files in ("driver", "shared"):
+                r = throughput(args.count, w, info["backend"], antialias=args.antialias, executor="ray",
+                               ray_files=files)
+                r["ray_start_s"] = round(start_s, 2)
+                r["overhead"] = round(1 - r["images_per_s"] / local["images_per_s"], 3)
+                r["steady_overhead"] = round(1 - r["steady_images_per_s"] / local["steady_images_per_s"], 3)
+                result["ray"].append({"local": local, "ray": r})
+                print(f"{w:7d} {'ray, ' + files + ' files':>16} {r['images_per_s']:7.1f} {r['steady_images_per_s']:13.1f} "
+                      f"{100 * r['overhead']:8.1f}% {100 * r['steady_overhead']:15.1f}%")
+        print(f"        (the local Ray instance with {w} CPUs took {start_s:.1f} s to start, not in these times)")
 
 
 _MEMORY_SCRIPT = r"""
@@ -121,6 +156,13 @@ def run(args: RenderBenchOptions) -> int:
     worker_counts = list(args.workers)
     if args.scene == "robot":
         return _run_robot(args, info, worker_counts)
+    if args.executor == "ray":
+        result = {"renderer": info, "cpu_count": os.cpu_count(), "antialias": args.antialias,
+                  "scene": "640x480, 1 target (duck), 2 occluders, occlusion 0.4", "load_average": list(os.getloadavg())}
+        print(f"renderer: {info['backend']} ({info['gl_renderer']}), {os.cpu_count()} CPUs, "
+              f"load average {os.getloadavg()[0]:.2f}")
+        _run_ray(args, info, worker_counts, result)
+        return _finish(args, result)
     result = {"renderer": info, "cpu_count": os.cpu_count(), "antialias": args.antialias,
               "scene": "640x480, 1 target (duck), 2 occluders, occlusion 0.4",
               "throughput": [], "memory": []}

@@ -14,6 +14,12 @@
 * Workers are separate processes (``spawn``), each with its own GL context;
   on OSMesa, whose pyrender path leaks, a worker is replaced after
   :data:`~pvbench.render.backends.OSMESA_RENDERS_PER_WORKER` images.
+* With ``executor="ray"`` every image is a Ray task (:func:`ray_render_image`;
+  each Ray worker process keeps its scene between tasks). By default a task
+  returns the image's encoded files and the driver writes them, so the nodes
+  need no shared filesystem and nothing is written by a task that dies; Ray
+  retries a task whose worker died. ``ray_files="shared"`` lets the tasks
+  write into the output folder themselves (every node must see it).
 """
 
 from __future__ import annotations
@@ -30,7 +36,8 @@ from pathlib import Path
 from pvbench.dataset.atomic import remove_stale_temporaries
 from pvbench.dataset.manifest import MANIFEST, config_hash, read_manifest, write_manifest
 from pvbench.dataset.models import ModelSet, open_models
-from pvbench.dataset.writer import SceneWriter, write_camera_json, write_sample_files
+from pvbench.dataset.writer import (SceneWriter, encode_sample_files, write_camera_json, write_encoded_files,
+                                    write_sample_files)
 from pvbench.errors import PvbenchError
 from pvbench.progress import Progress
 from pvbench.render import backends
@@ -52,6 +59,9 @@ class RenderJob:
     overwrite: bool = False
     progress: bool = True
     on_image: object = None  # optional callable, called once per finished image (benchmarks)
+    executor: str = "local"  # "local": worker processes; "ray": one Ray task per image
+    ray_address: str | None = None  # a Ray cluster to join (None: a local instance with ``workers`` CPUs)
+    ray_files: str = "driver"  # "driver": tasks return the files' bytes; "shared": tasks write into ``out``
 
 
 @dataclass
@@ -185,6 +195,38 @@ def _init_worker(config: RenderConfig, models_dir: str | None, backend: str, out
     _OUT = Path(out)
 
 
+#: Ray task retries after a worker process dies (a node lost, a crash in the GL driver)
+RAY_TASK_RETRIES = 3
+#: test hook: ``INDEX:MARKER`` makes the Ray task of image INDEX kill its worker process once
+#: (it creates MARKER first), to exercise Ray's retry
+_CRASH_ONCE_ENV = "PVBENCH_TEST_RAY_CRASH_ONCE"
+_RAY_SCENE: list = []  # [(config, backend), scene] of this Ray worker process
+
+
+def ray_render_image(cfg: RenderConfig, backend: str, split: str, index: int, out: str | None):
+    """One image as a Ray task: ``(index, label, files)``; ``files`` is None when the task wrote them into ``out``.
+
+    The scene is built once per Ray worker process and config, as a local worker builds it once.
+    """
+    crash = os.environ.get(_CRASH_ONCE_ENV, "")
+    if crash:
+        at, _, marker = crash.partition(":")
+        if at == str(index) and not os.path.exists(marker):
+            Path(marker).touch()
+            os._exit(17)
+    key = (cfg, backend)
+    if not _RAY_SCENE or _RAY_SCENE[0] != key:
+        if _RAY_SCENE:
+            _RAY_SCENE[1].close()
+        backends.activate(backend)
+        _RAY_SCENE[:] = [key, _make_scene(cfg, cfg.models)]
+    sample = _RAY_SCENE[1].render(split, index)
+    if out is not None:
+        write_sample_files(Path(out), sample)
+        return index, sample.label, None
+    return index, sample.label, encode_sample_files(sample)
+
+
 def _render_chunk(task: tuple[str, list[int]]):
     split, indices = task
     labels = []
@@ -206,6 +248,16 @@ def run(job: RenderJob) -> RenderSummary:
             raise PvbenchError(f"unknown split '{split}'; expected one of {', '.join(SPLITS)}")
     if job.workers < 1:
         raise PvbenchError(f"--workers must be >= 1, got {job.workers}")
+    if job.executor not in ("local", "ray"):
+        raise PvbenchError(f"--executor must be local or ray, got {job.executor!r}")
+    if job.ray_files not in ("driver", "shared"):
+        raise PvbenchError(f"--ray-files must be driver or shared, got {job.ray_files!r}")
+    if job.executor == "ray":
+        from pvbench.ray_support import check_reachable, import_ray
+
+        import_ray()  # not installed: the error names the extra, before the folder is touched
+        if job.ray_address:
+            check_reachable(job.ray_address)
     info = backends.resolve(job.backend)
     models = open_models(cfg.models)
     models.resolve(",".join(cfg.objects))  # unknown names -> error listing the known ones
@@ -276,7 +328,9 @@ def _render_split(job: RenderJob, cfg: RenderConfig, backend: str, split: str, p
     bar = Progress(len(pending), f"render {split}", unit="img") if job.progress else None
     try:
         use_pool = job.workers > 1 or backend == "osmesa"
-        if not use_pool:
+        if job.executor == "ray":
+            _render_on_ray(job, cfg, backend, split, pending, record, bar)
+        elif not use_pool:
             global _SCENE, _OUT
             backends.activate(backend)
             if _SCENE is None or getattr(_SCENE, "cfg", None) != cfg:
@@ -310,3 +364,50 @@ def _render_split(job: RenderJob, cfg: RenderConfig, backend: str, split: str, p
             w.flush()
         if bar:
             bar.close()
+
+
+def _render_on_ray(job: RenderJob, cfg: RenderConfig, backend: str, split: str, pending: list[int], record, bar) -> None:
+    """Render ``pending`` as one Ray task per image; records (and, by default, files) are written here as tasks finish.
+
+    At most four tasks per cluster CPU are in flight, so the object store holds
+    a bounded number of finished images however large the split.
+    """
+    from pvbench.ray_support import session
+
+    with session(job.ray_address, job.workers) as ray:
+        opts = dict(num_cpus=1, max_retries=RAY_TASK_RETRIES, retry_exceptions=False)
+        if backend == "osmesa":  # its pyrender path leaks: a fresh worker process now and then
+            opts["max_calls"] = backends.OSMESA_RENDERS_PER_WORKER
+        task = ray.remote(**opts)(ray_render_image)
+        cfg_ref = ray.put(cfg)
+        shared = str(job.out.resolve()) if job.ray_files == "shared" else None
+        window = 4 * max(1, int(ray.cluster_resources().get("CPU", 1)))
+        todo = iter(pending)
+        inflight = []
+
+        def submit(n: int) -> None:
+            for index in todo:
+                inflight.append(task.remote(cfg_ref, backend, split, index, shared))
+                n -= 1
+                if n == 0:
+                    return
+
+        submit(window)
+        while inflight:
+            done, rest = ray.wait(inflight, num_returns=1)
+            inflight[:] = rest
+            for ref in done:
+                try:
+                    index, label, files = ray.get(ref)
+                except ray.exceptions.RayError as exc:
+                    cause = getattr(exc, "cause", None)
+                    if isinstance(cause, PvbenchError):
+                        raise cause from None
+                    raise PvbenchError(f"a Ray render task of {split} failed (after up to {RAY_TASK_RETRIES} "
+                                       f"retries): {exc}") from None
+                if files is not None:
+                    write_encoded_files(job.out, files)
+                record(index, label)
+                if bar:
+                    bar.update(1)
+            submit(len(done))

@@ -48,6 +48,9 @@ def _render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene", default="object", choices=["object", "robot"], help="scene to time (object)")
     parser.add_argument("--env", default="land,surface,underwater",
                         help="robot scene environments to time, comma-separated (land,surface,underwater)")
+    parser.add_argument("--executor", default="local", choices=["local", "ray"],
+                        help="ray: time Ray tasks (files written by the driver, and by the tasks) against local "
+                             "workers at each worker count, and report the overhead (the ray extra)")
 
 
 def _render_run(args: argparse.Namespace) -> int:
@@ -56,7 +59,7 @@ def _render_run(args: argparse.Namespace) -> int:
     return run(RenderBenchOptions(
         count=args.count, workers=_ints(args.workers, "--workers", "1,2"), renders=args.renders,
         backend=args.backend, json=args.json, skip_memory=args.skip_memory, antialias=args.antialias,
-        scene=args.scene, env=_list(args.env) or (),
+        scene=args.scene, env=_list(args.env) or (), executor=args.executor,
     ))
 
 

@@ -19,6 +19,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from pvbench.errors import PvbenchError
+
 
 def _names(text: str | None) -> list[str] | None:
     """``"a, b"`` -> ``["a", "b"]``; None or empty -> None."""
@@ -44,7 +46,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", help="cpu or cuda (default: cuda when available)")
     parser.add_argument("--no-oracle", action="store_true", help="skip the ground-truth-field oracle")
     parser.add_argument("--overlays", type=int, default=4, help="qualitative overlays to save per model and protocol (4)")
-    parser.add_argument("--workers", type=int, default=1, help="rendering processes for missing test sets")
+    parser.add_argument("--workers", type=int, default=1, help="rendering processes for missing test sets; with "
+                        "--executor ray and no --ray-address, the CPUs of the local Ray instance")
+    parser.add_argument("--executor", default="local", choices=["local", "ray"],
+                        help="local (default), or ray: each model and the oracle on each protocol as a Ray task "
+                             "(the ray extra); the same results file")
+    parser.add_argument("--ray-address", metavar="ADDR",
+                        help="join this Ray cluster (HOST:PORT, ray://HOST:PORT, auto); default: a local instance")
     parser.add_argument("--backend", default="auto", help="rendering backend for missing test sets")
     parser.add_argument("--rerender", action="store_true",
                         help="render again protocol test sets that were rendered with other settings")
@@ -62,6 +70,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pvbench.benchmark.run import evaluate_protocols, parse_reference
 
+    if args.ray_address and args.executor != "ray":
+        raise PvbenchError("--ray-address applies to --executor ray")
     summary = evaluate_protocols(
         variants=_names(args.variants), objects=_names(args.objects), protocols=_names(args.protocols),
         count=args.count, model_names=_names(args.models), bop_dir=args.bop_dir, bop_split=args.bop_split,
@@ -69,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
         oracle=not args.no_oracle, overlays=args.overlays, workers=args.workers, backend=args.backend,
         rerender=args.rerender, pixel_filter=args.pixel_filter, pipeline=args.pipeline,
         also_filters=() if args.also_filters.strip().lower() == "none" else _names(args.also_filters) or (),
+        executor=args.executor, ray_address=args.ray_address,
     )
     print(summary.report())
     return 0

@@ -41,7 +41,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="dataset seed (0)")
     p.add_argument("--size", default="640x480", help="image size WxH; K is LINEMOD's scaled to it (640x480)")
     p.add_argument("--camera", help="intrinsics fx,fy,cx,cy for the image size (default: LINEMOD's)")
-    p.add_argument("--workers", type=int, default=1, help="rendering processes (1)")
+    p.add_argument("--workers", type=int, default=1, help="rendering processes (1); with --executor ray and no "
+                   "--ray-address, the CPUs of the local Ray instance")
+    p.add_argument("--executor", default="local", choices=["local", "ray"],
+                   help="local: worker processes (default); ray: one Ray task per image (the ray extra)")
+    p.add_argument("--ray-address", metavar="ADDR", help="join this Ray cluster (HOST:PORT, ray://HOST:PORT, auto); "
+                   "default: start a local instance")
+    p.add_argument("--ray-files", default="driver", choices=["driver", "shared"],
+                   help="driver: tasks return the image files and this process writes them (no shared filesystem "
+                        "needed, default); shared: tasks write into --out, which every node must see")
     p.add_argument("--backend", default="auto", choices=["auto", "egl", "osmesa"], help="OpenGL backend (auto: EGL, else OSMesa)")
     p.add_argument("--one-per-image", action="store_true", help="one target per image, cycling through --objects")
     p.add_argument("--occluders", default="objects,primitives,patches", help="occluder kinds to draw from")
@@ -132,7 +140,10 @@ def run(args: argparse.Namespace) -> int:
     if args.count < 1:
         raise PvbenchError(f"--count must be >= 1, got {args.count}")
     out = args.out or dataset_dir(f"{'-'.join(cfg.objects)}-occ{cfg.occlusion}")
-    job = RenderJob(cfg, out, {s: args.count for s in splits}, args.workers, args.backend, args.overwrite)
+    if args.executor != "ray" and (args.ray_address or args.ray_files != "driver"):
+        raise PvbenchError("--ray-address and --ray-files apply to --executor ray")
+    job = RenderJob(cfg, out, {s: args.count for s in splits}, args.workers, args.backend, args.overwrite,
+                    executor=args.executor, ray_address=args.ray_address, ray_files=args.ray_files)
     summary = run_job(job)
     info = summary.renderer
     print(f"renderer: {info.get('backend')} ({info.get('gl_vendor')}, {info.get('gl_renderer')})")

@@ -87,6 +87,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     s.add_argument("--backbone-weights", type=Path,
                    help="a local torchvision-layout ResNet-18 state dict for the encoder (width 1.0); "
                         "without it the encoder starts from scratch")
+    parser.add_argument("--ddp", type=int, metavar="N",
+                        help="data-parallel training in N local processes (torchrun; gloo on CPUs, nccl on GPUs): "
+                             "the profile's batch split over them, the weights those of one process")
     parser.add_argument("--no-progress", action="store_true", help="no progress output")
     parser.add_argument("--list", action="store_true", help="list the variants and profiles and exit")
 
@@ -128,10 +131,41 @@ def default_data(workspace: Path | None, objects: tuple[str, ...]) -> Path:
                        "choose one with --data")
 
 
+def _launch_ddp(args: argparse.Namespace) -> int:
+    """Run this command again in ``--ddp`` processes under PyTorch's launcher (``torchrun --standalone``)."""
+    import subprocess
+
+    if args.ddp < 1:
+        raise PvbenchError(f"--ddp must be a positive number of processes, got {args.ddp}")
+    if int(os.environ.get("WORLD_SIZE", "1") or 1) > 1:
+        raise PvbenchError("--ddp inside a torchrun process group: launch `pvbench train` under torchrun without --ddp, "
+                           "or --ddp without torchrun")
+    argv = list(getattr(args, "_argv", None) or sys.argv[1:])
+    rest, skip = [], False
+    for i, a in enumerate(argv):  # drop --ddp N / --ddp=N
+        if skip:
+            skip = False
+            continue
+        if a == "--ddp":
+            skip = True
+            continue
+        if a.startswith("--ddp="):
+            continue
+        rest.append(a)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={args.ddp}",
+           "-m", "pvbench.cli", *rest]
+    env = dict(os.environ)
+    if "OMP_NUM_THREADS" not in env:  # the cores shared out between the processes
+        env["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // args.ddp))
+    return subprocess.run(cmd, env=env).returncode
+
+
 def run(args: argparse.Namespace) -> int:
     if args.list:
         _print_list()
         return 0
+    if args.ddp is not None:
+        return _launch_ddp(args)
     from pvbench.pvnet.train import TrainOptions, train
 
     objects = tuple(o.strip() for o in args.objects.split(",") if o.strip())
@@ -176,6 +210,8 @@ def run(args: argparse.Namespace) -> int:
         return 130
     finally:
         signal.signal(signal.SIGTERM, previous)
+    if result.rank != 0:  # data-parallel: rank 0 reports
+        return 0
     first, last = result.initial_losses.get("total"), result.final_losses.get("total")
     if result.start_step >= result.total_steps:
         print(f"{result.out_dir}: already trained ({result.total_steps} steps); nothing to do")

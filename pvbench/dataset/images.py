@@ -57,25 +57,40 @@ def encode_png(array: np.ndarray, compression: int | None = None, flat: bool | N
     return buf.tobytes()
 
 
-def write_rgb(path: str | Path, rgb: np.ndarray) -> None:
-    """(H, W, 3) uint8 RGB -> PNG, atomically."""
+def encode_rgb(rgb: np.ndarray) -> bytes:
+    """(H, W, 3) uint8 RGB -> PNG bytes."""
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-    atomic_write_bytes(path, encode_png(rgb))
+    return encode_png(rgb)
+
+
+def encode_depth(depth_raw: np.ndarray) -> bytes:
+    """(H, W) uint16 raw depth -> 16-bit PNG bytes."""
+    if depth_raw.dtype != np.uint16 or depth_raw.ndim != 2:
+        raise ValueError(f"depth must be (H, W) uint16, got {depth_raw.shape} {depth_raw.dtype}")
+    return encode_png(depth_raw)
+
+
+def encode_mask(mask: np.ndarray) -> bytes:
+    """(H, W) bool -> 8-bit PNG bytes with 0 / 255."""
+    if mask.ndim != 2:
+        raise ValueError(f"mask must be (H, W), got {mask.shape}")
+    return encode_png(np.where(mask, 255, 0).astype(np.uint8))
+
+
+def write_rgb(path: str | Path, rgb: np.ndarray) -> None:
+    """(H, W, 3) uint8 RGB -> PNG, atomically."""
+    atomic_write_bytes(path, encode_rgb(rgb))
 
 
 def write_depth(path: str | Path, depth_raw: np.ndarray) -> None:
     """(H, W) uint16 raw depth -> 16-bit PNG, atomically."""
-    if depth_raw.dtype != np.uint16 or depth_raw.ndim != 2:
-        raise ValueError(f"depth must be (H, W) uint16, got {depth_raw.shape} {depth_raw.dtype}")
-    atomic_write_bytes(path, encode_png(depth_raw))
+    atomic_write_bytes(path, encode_depth(depth_raw))
 
 
 def write_mask(path: str | Path, mask: np.ndarray) -> None:
     """(H, W) bool -> 8-bit PNG with 0 / 255, atomically."""
-    if mask.ndim != 2:
-        raise ValueError(f"mask must be (H, W), got {mask.shape}")
-    atomic_write_bytes(path, encode_png(np.where(mask, 255, 0).astype(np.uint8)))
+    atomic_write_bytes(path, encode_mask(mask))
 
 
 def _read_bytes(path: Path, what: str) -> bytes:

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from pvbench.dataset import images
+from pvbench.dataset.atomic import atomic_write_bytes
 from pvbench.dataset.jsonio import mm, read_json, write_json
 from pvbench.dataset.labels import ImageLabel, Sample, TargetLabel, mask_name, scene_dir
 from pvbench.geometry.camera import Camera
@@ -61,21 +62,40 @@ def write_camera_json(root: str | Path, camera: Camera, depth_scale: float) -> N
     )
 
 
+def encode_sample_files(sample: Sample) -> list[tuple[str, bytes]]:
+    """A sample's image files (rgb, depth, masks) as ``(path relative to the dataset root, PNG bytes)``.
+
+    The bytes :func:`write_sample_files` writes; a worker that cannot reach the
+    output folder (a Ray task on another node) returns these to the process that can.
+    """
+    lab = sample.label
+    if len(sample.masks) != len(lab.targets) or len(sample.masks_visib) != len(lab.targets):
+        raise ValueError(f"image {lab.im_id}: {len(lab.targets)} targets but {len(sample.masks)} masks")
+    d = scene_dir(Path("."), lab.split, lab.scene_id)
+    files = [((d / "rgb" / f"{lab.im_id:06d}.png").as_posix(), images.encode_rgb(sample.rgb))]
+    if sample.depth is not None:
+        files.append(((d / "depth" / f"{lab.im_id:06d}.png").as_posix(), images.encode_depth(sample.depth)))
+    for gt_id, (m, mv) in enumerate(zip(sample.masks, sample.masks_visib)):
+        files.append(((d / "mask" / mask_name(lab.im_id, gt_id)).as_posix(), images.encode_mask(m)))
+        files.append(((d / "mask_visib" / mask_name(lab.im_id, gt_id)).as_posix(), images.encode_mask(mv)))
+    return files
+
+
+def write_encoded_files(root: str | Path, files: list[tuple[str, bytes]]) -> None:
+    """Write :func:`encode_sample_files`' output under ``root``, each file atomically."""
+    root = Path(root)
+    for rel, data in files:
+        if Path(rel).is_absolute() or ".." in Path(rel).parts:
+            raise ValueError(f"sample file path {rel!r} is not inside the dataset")
+        atomic_write_bytes(root / rel, data)
+
+
 def write_sample_files(root: str | Path, sample: Sample) -> None:
     """Write a sample's image files (rgb, depth, masks) atomically; no JSON records.
 
     Used by render workers; the process that owns the scene writes the records.
     """
-    lab = sample.label
-    if len(sample.masks) != len(lab.targets) or len(sample.masks_visib) != len(lab.targets):
-        raise ValueError(f"image {lab.im_id}: {len(lab.targets)} targets but {len(sample.masks)} masks")
-    d = scene_dir(Path(root), lab.split, lab.scene_id)
-    images.write_rgb(d / "rgb" / f"{lab.im_id:06d}.png", sample.rgb)
-    if sample.depth is not None:
-        images.write_depth(d / "depth" / f"{lab.im_id:06d}.png", sample.depth)
-    for gt_id, (m, mv) in enumerate(zip(sample.masks, sample.masks_visib)):
-        images.write_mask(d / "mask" / mask_name(lab.im_id, gt_id), m)
-        images.write_mask(d / "mask_visib" / mask_name(lab.im_id, gt_id), mv)
+    write_encoded_files(root, encode_sample_files(sample))
 
 
 class SceneWriter:

@@ -94,3 +94,31 @@ def test_default_voting_no_worse_than_pvnet_reference(noise_deg: float, outliers
 def test_reference_is_exact_on_a_clean_field() -> None:
     mask, vertex = _field(0.0, 0.0, 0)
     assert np.abs(reference_pvnet(mask, vertex, 0) - KEYPOINTS).max() < 1e-6
+
+
+def _median_errors(config: VotingConfig, noise_deg: float, outliers: float, seeds: int = 10) -> tuple[float, float]:
+    ours, ref = [], []
+    for seed in range(seeds):
+        mask, vertex = _field(noise_deg, outliers, seed)
+        votes = vote_keypoints(torch.from_numpy(mask), torch.from_numpy(vertex), None, config,
+                               torch.Generator().manual_seed(seed))
+        ours.append(np.linalg.norm(votes.mean.double().numpy() - KEYPOINTS, axis=1))
+        ref.append(np.linalg.norm(reference_pvnet(mask, vertex, seed) - KEYPOINTS, axis=1))
+    return float(np.median(ours)), float(np.median(ref))
+
+
+def test_angular_refinement_beats_perpendicular_distances() -> None:
+    """Squared angles (power 2, the default) land much closer than PVNet's squared distances (power 0),
+    which on their own match the reference scheme."""
+    angular, ref = _median_errors(VotingConfig(), 5.0, 0.0)
+    plain, _ = _median_errors(VotingConfig(refine_distance_power=0.0), 5.0, 0.0)
+    assert abs(plain - ref) <= 0.1 * ref, f"power 0 {plain:.3f} px, PVNet's scheme {ref:.3f} px"
+    assert angular <= 0.6 * plain, f"power 2 {angular:.3f} px against power 0 {plain:.3f} px (5 deg noise)"
+
+
+@pytest.mark.parametrize("bad", [-1.0, 5.0, float("nan")])
+def test_refine_distance_power_is_checked(bad: float) -> None:
+    from pvbench.errors import PvbenchError
+
+    with pytest.raises(PvbenchError, match="refine_distance_power"):
+        VotingConfig(refine_distance_power=bad)
