@@ -10,8 +10,9 @@ after the first 50 is reported, for every backend available.
 
 ``--executor ray`` times, at each worker count, local workers and then Ray
 tasks on a local Ray instance of that many CPUs, with the files written by
-the driver (the default) and by the tasks into the folder (``shared``). The
-instance is started before the clock starts, as a user's cluster would be
+the driver (the default) and by the tasks into the folder (``shared``),
+alternating, three times each (medians reported). Each Ray run has a fresh
+instance, started before the clock starts, as a user's cluster would be
 running (its start-up is reported apart); the Ray workers' process start and
 scene building are timed, as the local workers' are. The overhead is
 ``1 - ray / local`` images per second, end to end and steady.
@@ -93,28 +94,57 @@ def throughput(count: int, workers: int, backend: str, scene: str = "object", en
     return out
 
 
+#: alternating repetitions of ``--executor ray``'s runs (the median of each is reported)
+RAY_REPEATS = 3
+
+
+def _median(values: list[float]) -> float:
+    v = sorted(values)
+    return v[len(v) // 2] if len(v) % 2 else 0.5 * (v[len(v) // 2 - 1] + v[len(v) // 2])
+
+
 def _run_ray(args: RenderBenchOptions, info: dict, worker_counts: list[int], result: dict) -> None:
-    """``--executor ray``: local workers, then Ray (driver-written and task-written files), per worker count."""
+    """``--executor ray``: local workers, Ray with driver-written and with task-written files, alternating
+    :data:`RAY_REPEATS` times per worker count (this machine's speed drifts by 10-20% between runs)."""
     from pvbench.ray_support import session
 
-    print(f"{'workers':>7} {'executor':>16} {'img/s':>7} {'steady img/s':>13} {'overhead':>9} {'steady overhead':>16}")
+    print(f"{'workers':>7} {'executor':>18} {'img/s':>7} {'steady img/s':>13} {'overhead':>9} {'steady overhead':>16}"
+          f"   (medians of {RAY_REPEATS} alternating runs)")
     result["ray"] = []
+    modes = [("local", "driver"), ("ray", "driver"), ("ray", "shared")]
     for w in worker_counts:
-        local = throughput(args.count, w, info["backend"], antialias=args.antialias)
-        print(f"{w:7d} {'local':>16} {local['images_per_s']:7.1f} {local['steady_images_per_s']:13.1f}")
-        t0 = time.perf_counter()
-        with session(None, w):
-            start_s = time.perf_counter() - t0
-            for files in ("driver", "shared"):
-                r = throughput(args.count, w, info["backend"], antialias=args.antialias, executor="ray",
-                               ray_files=files)
-                r["ray_start_s"] = round(start_s, 2)
-                r["overhead"] = round(1 - r["images_per_s"] / local["images_per_s"], 3)
-                r["steady_overhead"] = round(1 - r["steady_images_per_s"] / local["steady_images_per_s"], 3)
-                result["ray"].append({"local": local, "ray": r})
-                print(f"{w:7d} {'ray, ' + files + ' files':>16} {r['images_per_s']:7.1f} {r['steady_images_per_s']:13.1f} "
-                      f"{100 * r['overhead']:8.1f}% {100 * r['steady_overhead']:15.1f}%")
-        print(f"        (the local Ray instance with {w} CPUs took {start_s:.1f} s to start, not in these times)")
+        runs: dict[tuple[str, str], list[dict]] = {m: [] for m in modes}
+        starts: list[float] = []
+        for _ in range(RAY_REPEATS):
+            for executor, files in modes:
+                if executor == "local":
+                    r = throughput(args.count, w, info["backend"], antialias=args.antialias)
+                else:  # a fresh instance each time: its workers start and build their scenes in the timed run
+                    t0 = time.perf_counter()
+                    with session(None, w):
+                        starts.append(time.perf_counter() - t0)
+                        r = throughput(args.count, w, info["backend"], antialias=args.antialias, executor=executor,
+                                       ray_files=files)
+                runs[(executor, files)].append(r)
+        start_s = _median(starts)
+        med = {m: {k: _median([r[k] for r in rs]) for k in ("images_per_s", "steady_images_per_s")}
+               for m, rs in runs.items()}
+        local = med[("local", "driver")]
+        for (executor, files), m in med.items():
+            row = {"workers": w, "executor": executor, "files": files if executor == "ray" else None,
+                   "images": args.count, "repeats": RAY_REPEATS, **{k: round(v, 2) for k, v in m.items()},
+                   "runs": runs[(executor, files)]}
+            label = "local" if executor == "local" else f"ray, {files} files"
+            if executor == "ray":
+                row["overhead"] = round(1 - m["images_per_s"] / local["images_per_s"], 3)
+                row["steady_overhead"] = round(1 - m["steady_images_per_s"] / local["steady_images_per_s"], 3)
+                row["ray_start_s"] = round(start_s, 2)
+                print(f"{w:7d} {label:>18} {m['images_per_s']:7.1f} {m['steady_images_per_s']:13.1f} "
+                      f"{100 * row['overhead']:8.1f}% {100 * row['steady_overhead']:15.1f}%")
+            else:
+                print(f"{w:7d} {label:>18} {m['images_per_s']:7.1f} {m['steady_images_per_s']:13.1f}")
+            result["ray"].append(row)
+        print(f"        (a local Ray instance with {w} CPUs took {start_s:.1f} s to start (median), not in these times)")
 
 
 _MEMORY_SCRIPT = r"""

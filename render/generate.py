@@ -15,11 +15,13 @@
   on OSMesa, whose pyrender path leaks, a worker is replaced after
   :data:`~pvbench.render.backends.OSMESA_RENDERS_PER_WORKER` images.
 * With ``executor="ray"`` every image is a Ray task (:func:`ray_render_image`;
-  each Ray worker process keeps its scene between tasks). By default a task
-  returns the image's encoded files and the driver writes them, so the nodes
-  need no shared filesystem and nothing is written by a task that dies; Ray
-  retries a task whose worker died. ``ray_files="shared"`` lets the tasks
-  write into the output folder themselves (every node must see it).
+  each Ray worker process keeps its scene between tasks); Ray retries a task
+  whose worker died. With ``ray_files="driver"`` a task returns the image's
+  encoded files and the driver writes them, so the nodes need no shared
+  filesystem and nothing is written by a task that dies; with ``"shared"``
+  the tasks write into the output folder themselves (atomically; every node
+  must see it). ``"auto"`` (default): shared on a local instance, driver on
+  a cluster (:func:`ray_files_mode`).
 """
 
 from __future__ import annotations
@@ -61,7 +63,8 @@ class RenderJob:
     on_image: object = None  # optional callable, called once per finished image (benchmarks)
     executor: str = "local"  # "local": worker processes; "ray": one Ray task per image
     ray_address: str | None = None  # a Ray cluster to join (None: a local instance with ``workers`` CPUs)
-    ray_files: str = "driver"  # "driver": tasks return the files' bytes; "shared": tasks write into ``out``
+    ray_files: str = "auto"  # "driver": tasks return the files' bytes; "shared": tasks write into ``out``;
+    # "auto": shared on a local instance (this machine's folder), driver on a cluster (no shared filesystem needed)
 
 
 @dataclass
@@ -195,6 +198,18 @@ def _init_worker(config: RenderConfig, models_dir: str | None, backend: str, out
     _OUT = Path(out)
 
 
+#: how a Ray task's image files reach the output folder (``RenderJob.ray_files``)
+RAY_FILES = ("auto", "driver", "shared")
+
+
+def ray_files_mode(ray_files: str, ray_address: str | None) -> str:
+    """``driver`` or ``shared``: ``auto`` is ``shared`` on a local Ray instance (its tasks run on this machine,
+    where the output folder is) and ``driver`` on a cluster (the nodes need no shared filesystem)."""
+    if ray_files != "auto":
+        return ray_files
+    return "driver" if ray_address else "shared"
+
+
 #: Ray task retries after a worker process dies (a node lost, a crash in the GL driver)
 RAY_TASK_RETRIES = 3
 #: test hook: ``INDEX:MARKER`` makes the Ray task of image INDEX kill its worker process once
@@ -250,8 +265,8 @@ def run(job: RenderJob) -> RenderSummary:
         raise PvbenchError(f"--workers must be >= 1, got {job.workers}")
     if job.executor not in ("local", "ray"):
         raise PvbenchError(f"--executor must be local or ray, got {job.executor!r}")
-    if job.ray_files not in ("driver", "shared"):
-        raise PvbenchError(f"--ray-files must be driver or shared, got {job.ray_files!r}")
+    if job.ray_files not in RAY_FILES:
+        raise PvbenchError(f"--ray-files must be one of {', '.join(RAY_FILES)}, got {job.ray_files!r}")
     if job.executor == "ray":
         from pvbench.ray_support import check_reachable, import_ray
 
@@ -380,7 +395,7 @@ def _render_on_ray(job: RenderJob, cfg: RenderConfig, backend: str, split: str, 
             opts["max_calls"] = backends.OSMESA_RENDERS_PER_WORKER
         task = ray.remote(**opts)(ray_render_image)
         cfg_ref = ray.put(cfg)
-        shared = str(job.out.resolve()) if job.ray_files == "shared" else None
+        shared = str(job.out.resolve()) if ray_files_mode(job.ray_files, job.ray_address) == "shared" else None
         window = 4 * max(1, int(ray.cluster_resources().get("CPU", 1)))
         todo = iter(pending)
         inflight = []

@@ -47,9 +47,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="local: worker processes (default); ray: one Ray task per image (the ray extra)")
     p.add_argument("--ray-address", metavar="ADDR", help="join this Ray cluster (HOST:PORT, ray://HOST:PORT, auto); "
                    "default: start a local instance")
-    p.add_argument("--ray-files", default="driver", choices=["driver", "shared"],
+    p.add_argument("--ray-files", default="auto", choices=["auto", "driver", "shared"],
                    help="driver: tasks return the image files and this process writes them (no shared filesystem "
-                        "needed, default); shared: tasks write into --out, which every node must see")
+                        "needed); shared: tasks write into --out, which every node must see; auto (default): "
+                        "shared on a local Ray instance, driver with --ray-address")
     p.add_argument("--backend", default="auto", choices=["auto", "egl", "osmesa"], help="OpenGL backend (auto: EGL, else OSMesa)")
     p.add_argument("--one-per-image", action="store_true", help="one target per image, cycling through --objects")
     p.add_argument("--occluders", default="objects,primitives,patches", help="occluder kinds to draw from")
@@ -140,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
     if args.count < 1:
         raise PvbenchError(f"--count must be >= 1, got {args.count}")
     out = args.out or dataset_dir(f"{'-'.join(cfg.objects)}-occ{cfg.occlusion}")
-    if args.executor != "ray" and (args.ray_address or args.ray_files != "driver"):
+    if args.executor != "ray" and (args.ray_address or args.ray_files != "auto"):
         raise PvbenchError("--ray-address and --ray-files apply to --executor ray")
     job = RenderJob(cfg, out, {s: args.count for s in splits}, args.workers, args.backend, args.overwrite,
                     executor=args.executor, ray_address=args.ray_address, ray_files=args.ray_files)
