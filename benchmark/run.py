@@ -245,6 +245,14 @@ def evaluate_protocols(
     from pvbench.benchmark.bop19 import write_bop19
     from pvbench.benchmark.results import write_results
 
+    if executor not in ("local", "ray"):
+        raise PvbenchError(f"--executor must be local or ray, got {executor!r}")
+    if executor == "ray":
+        from pvbench.ray_support import check_reachable, import_ray
+
+        import_ray()
+        if ray_address:
+            check_reachable(ray_address)
     if count is not None and count < 1:
         raise PvbenchError(f"--count must be >= 1, got {count}")
     if overlays < 0:
@@ -260,14 +268,6 @@ def evaluate_protocols(
     explicit = bool(protocols) and bool(objects)
     all_rows: list[dict] = []
     skipped: list[str] = []
-    if executor not in ("local", "ray"):
-        raise PvbenchError(f"--executor must be local or ray, got {executor!r}")
-    if executor == "ray":
-        from pvbench.ray_support import check_reachable, import_ray
-
-        import_ray()
-        if ray_address:
-            check_reachable(ray_address)
     jobs: list[_Job] = []
     for protocol in selected:
         if protocol.scene != "object" and not _scene_available(protocol.scene):

@@ -36,3 +36,14 @@ def test_ray_evaluation_writes_the_local_results(tmp_path, monkeypatch, capsys):
 
     assert main(["evaluate", "--protocols", "lm", "--count", "1", "--ray-address", "127.0.0.1:6379"]) == 2
     assert "applies to --executor ray" in capsys.readouterr().err
+
+
+def test_evaluate_on_ray_without_ray_or_its_cluster_says_so(tmp_path, monkeypatch, capsys):
+    import sys
+
+    monkeypatch.setenv("PVBENCH_WORKSPACE", str(tmp_path))
+    assert main(["evaluate", "--executor", "ray", "--ray-address", "127.0.0.1:9"]) == 2
+    assert "--ray-address 127.0.0.1:9: no Ray cluster answers there" in capsys.readouterr().err
+    monkeypatch.setitem(sys.modules, "ray", None)
+    assert main(["evaluate", "--executor", "ray"]) == 2
+    assert "pip install 'pvbench[ray]'" in capsys.readouterr().err
