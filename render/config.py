@@ -60,6 +60,12 @@ class RenderConfig:
         env: the robot scene's environment: ``"land"``, ``"surface"`` or ``"underwater"``
             (ignored by the object scene).
         models: BOP models folder, a bundled set's name ("dock"), or None for the bundled stand-ins.
+        truncation: the largest share of a target's silhouette that may lie
+            outside the image (0, the default: its whole projected 3D box
+            inside). The pixels beyond the border count as hidden, as BOP
+            counts them, so a truncated target's occluders hide only the rest
+            of its requested occlusion, and one truncated beyond its request
+            is drawn again.
         antialias: ``"msaa"`` (4x multisampled colour pass, the default),
             ``"edges"`` (one single-sample pass, depth-step pixels softened,
             :mod:`pvbench.render.antialias`: faster, but see its caveat) or
@@ -84,6 +90,7 @@ class RenderConfig:
     env: str = "land"
     models: str | None = None
     antialias: str = "msaa"
+    truncation: float = 0.0
     extra: dict = field(default_factory=dict)
 
     def identity(self) -> dict:
@@ -96,4 +103,6 @@ class RenderConfig:
             d[k] = list(d[k])
         if d["antialias"] == "msaa":  # the default adds nothing: an msaa config hashes as one without the field
             del d["antialias"]
+        if not d["truncation"]:  # likewise: configs from before the field keep their hash
+            del d["truncation"]
         return d

@@ -206,7 +206,12 @@ class ObjectScene:
                 u, v = rng.uniform(0, cam.width), rng.uniform(0, cam.height)
                 t = np.array([(u - cam.cx) * z / cam.fx, (v - cam.cy) * z / cam.fy, z])
                 T = make_transform(R, t)
-                box = oc.box_apart(project_points(cam.K, T, corners), boxes, cam.width, cam.height)
+                if self.cfg.truncation > 0:
+                    mesh = self.models.mesh(obj_id)
+                    box = oc.truncated_box_apart(cam.K, T, mesh.vertices, mesh.faces, cam.width, cam.height, boxes,
+                                                 self.cfg.truncation)
+                else:
+                    box = oc.box_apart(project_points(cam.K, T, corners), boxes, cam.width, cam.height)
                 if box is None:
                     continue
                 boxes.append(box)

@@ -98,9 +98,51 @@ def box_apart(uv: np.ndarray, boxes: list[Box], width: int, height: int) -> Box 
     x1, y1 = uv.max(axis=0)
     if x0 < 1 or y0 < 1 or x1 > width - 2 or y1 > height - 2:
         return None
+    return _apart((x0, y0, x1, y1), boxes)
+
+
+def _apart(box: Box, boxes: list[Box]) -> Box | None:
+    x0, y0, x1, y1 = box
     if any(x0 < b[2] and b[0] < x1 and y0 < b[3] and b[1] < y1 for b in boxes):
         return None
-    return (x0, y0, x1, y1)
+    return box
+
+
+#: the silhouette test of :func:`truncated_box_apart` rasterises at this fraction of the image's size
+TRUNCATION_RASTER_SCALE = 0.25
+
+
+def truncated_box_apart(K: np.ndarray, T: np.ndarray, vertices: np.ndarray, faces: np.ndarray, width: int,
+                        height: int, boxes: list[Box], truncation: float, min_pixels: int = 30) -> Box | None:
+    """The box of the target's silhouette inside the image when at most ``truncation`` of the silhouette
+    lies outside it, at least ``min_pixels`` inside, and the box overlaps none of ``boxes``; else None.
+
+    Close views of a large object project its near 3D box corners far
+    outside the image, so the share is measured on the silhouette itself,
+    rasterised at :data:`TRUNCATION_RASTER_SCALE` of the image (the labels'
+    own count of the pixels beyond the border, at full size, then decides the
+    occlusion, as for any target).
+    """
+    from pvbench.geometry.raster import rasterize_silhouette
+
+    f = TRUNCATION_RASTER_SCALE
+    w, h = max(1, int(round(width * f))), max(1, int(round(height * f)))
+    Ks = np.asarray(K, np.float64).copy()
+    Ks[0] *= w / width
+    Ks[1] *= h / height
+    Ks[0, 2] += 0.5 * w / width - 0.5  # pixel centres: x_small = (x + 0.5) s - 0.5
+    Ks[1, 2] += 0.5 * h / height - 0.5
+    pad = max(w, h) * 2
+    sil = rasterize_silhouette(Ks, T, vertices, faces, w, h, pad=pad)
+    inside = sil[pad:pad + h, pad:pad + w]
+    n_all, n_in = int(sil.sum()), int(inside.sum())
+    if n_in * (width / w) * (height / h) < min_pixels or n_all == 0 or 1.0 - n_in / n_all > truncation:
+        return None
+    ys, xs = np.nonzero(inside)
+    sx, sy = width / w, height / h
+    box = (max(0.0, xs.min() * sx - sx), max(0.0, ys.min() * sy - sy),
+           min(width - 1.0, (xs.max() + 2) * sx), min(height - 1.0, (ys.max() + 2) * sy))
+    return _apart(box, boxes)
 
 
 @dataclass(frozen=True)

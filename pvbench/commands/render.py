@@ -68,6 +68,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--antialias", default="msaa", choices=["msaa", "edges", "none"],
                    help="msaa: 4x multisampled colour (default); edges: one pass, depth-step pixels softened "
                         "(faster; colour may differ by one level in rare pixels between runs); none")
+    p.add_argument("--truncation", type=float, default=0.0, metavar="SHARE",
+                   help="largest share of a target's silhouette that may lie outside the image (0: none); "
+                        "the pixels beyond the border count towards its occlusion, as in BOP, so --occlusion's "
+                        "maximum bounds the truncation too")
     p.add_argument("--no-check", action="store_true", help="skip the dataset check at the end")
 
 
@@ -105,6 +109,8 @@ def build_config(args: argparse.Namespace):
         if not 0 <= args.inplane <= 180:
             raise PvbenchError(f"--inplane {args.inplane:g}: expected degrees in [0, 180]")
         inplane["max_inplane_deg"] = float(args.inplane)
+    if not 0.0 <= args.truncation < 1.0:
+        raise PvbenchError(f"--truncation {args.truncation:g}: expected a share of the box in [0, 1)")
     n_occ = _range(args.occluders_per_target, "occluders-per-target", int)
     if n_occ[0] < 1:
         raise PvbenchError("--occluders-per-target: at least 1")
@@ -123,6 +129,7 @@ def build_config(args: argparse.Namespace):
         env=args.env if args.scene == "robot" else "land",
         models=_models_spec(args.models),
         antialias=args.antialias,
+        truncation=float(args.truncation),
         **inplane,
     )
 

@@ -4,8 +4,9 @@ A target stands upright with a random heading on the ground (land) or the
 seabed, floats partly submerged on the waves (surface: its draught is drawn
 so that the water hides part of its requested occlusion), or hovers at any
 orientation under water (half of the targets), at a camera depth ``t_z`` in
-``RenderConfig.distance``. Projected 3D boxes lie inside the image and do not
-overlap, as in the object scene. World frame: z up, metres.
+``RenderConfig.distance``. Projected 3D boxes lie inside the image (or, with
+``RenderConfig.truncation``, at most that share of the silhouette outside it)
+and do not overlap, as in the object scene. World frame: z up, metres.
 """
 
 from __future__ import annotations
@@ -110,22 +111,27 @@ class TargetLayout:
                 y_c = (z_origin - view.c[2] - a[0] * x_c - a[2] * tz) / a[1]
                 P = view.to_world(np.array([x_c, y_c, tz]))
             T_c = view.T_w2c @ make_transform(R, P)
-            if not self.box_ok(T_c, corners, boxes):
+            box = self.box_ok(T_c, obj_id, corners, boxes)
+            if box is None:
                 continue
-            uv = project_points(K, T_c, corners)
-            boxes.append((*uv.min(axis=0), *uv.max(axis=0)))
+            boxes.append(box)
             prop = self.world.objects[obj_id]
             self.world.place(prop, P, R)
             return Target(obj_id, prop, R, P, support, occ, box=boxes[-1])
         return None
 
-    def box_ok(self, T_c: np.ndarray, corners: np.ndarray, boxes: list[Box]) -> bool:
-        """Whether the 3D box ``corners`` (8, 3) posed at ``T_c`` is clear of the camera, in the image and apart."""
+    def box_ok(self, T_c: np.ndarray, obj_id: int, corners: np.ndarray, boxes: list[Box]) -> Box | None:
+        """The image box of target ``obj_id`` (its 3D box ``corners`` (8, 3)) posed at ``T_c`` when it is clear of
+        the camera, in the image (up to ``RenderConfig.truncation`` of its silhouette outside) and apart; else None."""
         cam = self.cam
         Xc = corners @ T_c[:3, :3].T + T_c[:3, 3]
         if Xc[:, 2].min() < MIN_CLEARANCE + 0.1:
-            return False
-        return oc.box_apart(project_points(cam.K, T_c, corners), boxes, cam.width, cam.height) is not None
+            return None
+        if self.cfg.truncation > 0:
+            mesh = self.models.mesh(obj_id)
+            return oc.truncated_box_apart(cam.K, T_c, mesh.vertices, mesh.faces, cam.width, cam.height, boxes,
+                                          self.cfg.truncation, MIN_PIXELS)
+        return oc.box_apart(project_points(cam.K, T_c, corners), boxes, cam.width, cam.height)
 
     def float_targets(self, rng: np.random.Generator, targets: list[Target], owner: np.ndarray,
                       depth: np.ndarray, view: View) -> bool:
@@ -156,11 +162,11 @@ class TargetLayout:
         for t in targets:
             T_c = view.T_w2c @ make_transform(t.R, t.pos)
             corners = bbox_corners(self.models.mesh(t.obj_id).vertices)
-            if not self.box_ok(T_c, corners, boxes):
+            box = self.box_ok(T_c, t.obj_id, corners, boxes)
+            if box is None:
                 return False
-            uv = project_points(K, T_c, corners)
-            boxes.append((*uv.min(axis=0), *uv.max(axis=0)))
-            t.box = boxes[-1]
+            boxes.append(box)
+            t.box = box
         return True
 
 

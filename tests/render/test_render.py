@@ -234,3 +234,19 @@ def test_render_ends_with_the_check_and_writes_a_preview(tmp_path, capsys):
 
     img = cv2.imread(str(sheet))
     assert img is not None and img.shape[0] > 100 and img.std() > 10
+
+
+def test_truncation_lets_targets_cross_the_border_and_counts_it_as_occlusion(tmp_path):
+    out = tmp_path / "truncated"
+    assert main(["render", "--objects", "duck", "--size", "320x240", "--distance", "0.3:0.45", "--split", "train",
+                 "--occlusion", "0:0.7", "--truncation", "0.5", "--count", "8", "--seed", "2", "--out", str(out)]) == 0
+    ds = BopDataset(out, "train")
+    crossing = 0
+    for lab in ds.labels:
+        sample = ds.load(lab, depth=False)
+        for gt_id, t in enumerate(lab.targets):
+            full = sample.masks[gt_id]
+            crossing += t.px_count_all > full.sum() + 5
+            assert abs((1 - sample.masks_visib[gt_id].sum() / t.px_count_all) - t.occlusion_requested) <= 0.05 + 1e-9
+    assert crossing >= 1
+    assert main(["render", "--objects", "duck", "--truncation", "1.5", "--out", str(tmp_path / "bad")]) == 2

@@ -376,3 +376,34 @@ def test_unreachable_occlusion_is_an_error_and_nothing_is_damaged(tmp_path):
     proc = cli(*bad, "--out", str(existing))
     assert proc.returncode == 2 and "different config" in proc.stderr
     assert tree_digest(existing) == digest
+
+
+@pytest.mark.parametrize("env", ["land", "underwater"])
+def test_close_truncated_views_of_the_dock_module_keep_exact_labels(models, env):
+    """--truncation: the recovery module close up, partly outside the image; BOP's accounting of the border."""
+    from pvbench.dataset.models import open_models
+    from pvbench.render.scenes import make_scene
+
+    dock = open_models("dock")
+    cfg = RenderConfig(objects=("dock",), scene="robot", env=env, camera=SMALL, distance=(0.3, 0.8),
+                       occlusion=OcclusionSpec(0.0, 0.8), truncation=0.6, models="dock", seed=3)
+    assert cfg.identity()["truncation"] == 0.6
+    assert "truncation" not in robot_config(env).identity()  # older configs keep their hash
+    scene = make_scene(cfg, dock)
+    try:
+        samples = [scene.render("train", i) for i in range(6)]
+    finally:
+        scene.close()
+    beyond = []
+    for s in samples:
+        for gt_id, t in enumerate(s.label.targets):
+            mesh = dock.mesh(t.obj_id)
+            pad = 320
+            sil = rasterize_silhouette(s.label.camera.K, t.T_m2c, mesh.vertices, mesh.faces, 320, 240, pad=pad)
+            inside = sil[pad:pad + 240, pad:pad + 320]
+            assert mask_iou(inside, s.masks[gt_id]) >= 0.98
+            assert t.px_count_all == pytest.approx(sil.sum(), rel=0.02)  # the pixels beyond the border counted
+            beyond.append(1 - inside.sum() / sil.sum())
+            occ = 1 - s.masks_visib[gt_id].sum() / t.px_count_all
+            assert abs(occ - t.occlusion_requested) <= cfg.tolerance + 1e-9
+    assert max(beyond) > 0.1, f"no view was truncated: {beyond}"
