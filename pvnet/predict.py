@@ -137,6 +137,9 @@ class Predictor:
             keypoints). Voting and PnP are the same for both.
         threads: onnxruntime's intra-op threads (default: one per core).
         precision: ``"fp32"``, or ``"bf16"`` (torch: the network under bf16 autocast, as training runs it).
+        first_pass_scale: the whole-image pass's input scale in two-stage mode
+            (default: the model's, at which training objects have their crop
+            size); smaller is faster, as the crops still run at the training scale.
         second_passes: crops per object in two-stage mode, each placed by the
             previous pass (1: the first pass places the only crop; the
             default 2 re-centres it on the first crop's pose, which lowered
@@ -157,7 +160,8 @@ class Predictor:
                  voting: VotingConfig = VotingConfig(), pnp: PnPConfig = PnPConfig(),
                  method: str = "uncertainty", seed: int = 0, pixel_filter: str | None = None,
                  also_filters: tuple[str, ...] = (), pipeline: str = "auto", second_passes: int = 2,
-                 runtime: str = "torch", threads: int | None = None, precision: str = "fp32"):
+                 runtime: str = "torch", threads: int | None = None, precision: str = "fp32",
+                 first_pass_scale: float | None = None):
         from .export import is_onnx_file
 
         if runtime not in RUNTIMES:
@@ -207,6 +211,15 @@ class Predictor:
         if not isinstance(second_passes, int) or second_passes < 1:
             raise PvbenchError(f"second_passes must be a positive integer, got {second_passes!r}")
         self.second_passes = second_passes
+        #: the whole-image pass's input (the model's own scale unless ``first_pass_scale`` is given)
+        self.first_input = self.meta.input
+        if first_pass_scale is not None:
+            if self.crop is None:
+                raise PvbenchError("first_pass_scale sets the whole-image pass of a two-stage model; this model runs "
+                                   "in one pass at the scale it was trained at")
+            if not (isinstance(first_pass_scale, (int, float)) and 0.05 <= first_pass_scale <= 2.0):
+                raise PvbenchError(f"first_pass_scale must be in [0.05, 2], got {first_pass_scale!r}")
+            self.first_input = dataclasses.replace(self.meta.input, input_scale=float(first_pass_scale))
         self.models = models or _training_models(self.meta)
         k = self.meta.num_keypoints
         #: per object id: 3D keypoints (K, 3), diameter, and the 3D box's corners (8, 3) for overlays
@@ -237,6 +250,8 @@ class Predictor:
         label = method_label(self.meta.variant, str(self.meta.train_config.get("strategy", "full")), pixel_filter)
         own = "two-stage" if self.meta.train_config.get("object_crop") else "full"
         label = label if self.pipeline == own else f"{label}:{self.pipeline}"
+        if self.first_input.input_scale != self.meta.input.input_scale:
+            label += f":first{self.first_input.input_scale:g}"
         if self.runtime == "onnx":
             label += ":onnx-int8" if self.model.metadata.get("int8") else ":onnx"
         elif self.precision == "bf16":
@@ -278,7 +293,7 @@ class Predictor:
         k = self.meta.num_keypoints
         if len(placed) < self.meta.num_classes:
             t0 = time.perf_counter()
-            prep = prepare_input(rgb, self.meta.input, self.device)
+            prep = prepare_input(rgb, self.first_input, self.device)
             t1 = time.perf_counter()
             raw = self._network(prep.image)
             outputs = {name: prep.unpad(v) for name, v in raw.items()}

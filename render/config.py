@@ -66,6 +66,8 @@ class RenderConfig:
             counts them, so a truncated target's occluders hide only the rest
             of its requested occlusion, and one truncated beyond its request
             is drawn again.
+        effects: camera effects applied after the labels are measured
+            (:mod:`pvbench.render.effects`; empty: none).
         antialias: ``"msaa"`` (4x multisampled colour pass, the default),
             ``"edges"`` (one single-sample pass, depth-step pixels softened,
             :mod:`pvbench.render.antialias`: faster, but see its caveat) or
@@ -91,6 +93,7 @@ class RenderConfig:
     models: str | None = None
     antialias: str = "msaa"
     truncation: float = 0.0
+    effects: tuple[str, ...] = ()
     extra: dict = field(default_factory=dict)
 
     def identity(self) -> dict:
@@ -105,4 +108,8 @@ class RenderConfig:
             del d["antialias"]
         if not d["truncation"]:  # likewise: configs from before the field keep their hash
             del d["truncation"]
+        if self.effects:
+            d["effects"] = list(self.effects)
+        else:
+            del d["effects"]
         return d

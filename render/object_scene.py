@@ -52,6 +52,7 @@ from pvbench.render.antialias import MODES as ANTIALIAS_MODES
 from pvbench.render.antialias import antialias_edges
 from pvbench.render.backgrounds import make_backgrounds, texture
 from pvbench.render.config import RenderConfig, image_seed
+from pvbench.render.effects import apply_effects
 from pvbench.render.engine import Engine, Light
 
 DEPTH_EQ = 1e-4  # metres: "same surface" when comparing depths
@@ -123,7 +124,9 @@ class ObjectScene:
         frame = oc.first_success(lambda: self._attempt(rng, ids))
         if isinstance(frame, str):
             raise oc.unreachable(f"image {index} of {split}", self.cfg.tolerance, frame)
-        return labelling.make_sample(split, index, seed, self.cam, self.cfg.depth_scale, "object", frame)
+        sample = labelling.make_sample(split, index, seed, self.cam, self.cfg.depth_scale, "object", frame)
+        sample.rgb = apply_effects(sample.rgb, self.cfg.effects, seed)  # the labels stay the clean scene's
+        return sample
 
     def _attempt(self, rng: np.random.Generator, ids: list[int]):
         """One draw of the image: ``(rgb, depth_raw, labels, masks, visibs)``, or why it failed."""

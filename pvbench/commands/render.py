@@ -72,6 +72,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="largest share of a target's silhouette that may lie outside the image (0: none); "
                         "the pixels beyond the border count towards its occlusion, as in BOP, so --occlusion's "
                         "maximum bounds the truncation too")
+    p.add_argument("--effects", default="none", metavar="LIST",
+                   help="camera effects after the labels: all, none (default) or some of defocus, motion, exposure, "
+                        "noise, white-balance, jpeg; each applied to half of the images, strengths drawn per image")
     p.add_argument("--no-check", action="store_true", help="skip the dataset check at the end")
 
 
@@ -92,6 +95,7 @@ def build_config(args: argparse.Namespace):
     from pvbench.geometry.camera import LINEMOD_CAMERA, parse_intrinsics, parse_size
     from pvbench.occluders import parse_kinds, parse_occlusion
     from pvbench.render.config import RenderConfig
+    from pvbench.render.effects import parse_effects
 
     w, h = parse_size(args.size)
     if args.camera:
@@ -130,6 +134,7 @@ def build_config(args: argparse.Namespace):
         models=_models_spec(args.models),
         antialias=args.antialias,
         truncation=float(args.truncation),
+        effects=parse_effects(args.effects),
         **inplane,
     )
 

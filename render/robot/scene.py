@@ -44,6 +44,7 @@ from pvbench.occluders.kinds import Patch
 from pvbench.render import labelling
 from pvbench.render import occlusion_control as oc
 from pvbench.render.config import RenderConfig, image_seed
+from pvbench.render.effects import apply_effects
 from pvbench.render.robot import model as rm
 from pvbench.render.robot import physics as rp
 from pvbench.render.robot.config import DEFAULT_WAVES, MIN_PIXELS, check_config
@@ -131,8 +132,10 @@ class RobotScene:
         frame = oc.first_success(lambda: self._attempt(rng, ids, water_rng))
         if isinstance(frame, str):
             raise oc.unreachable(f"image {index} of {split} ({self.env})", self.cfg.tolerance, frame)
-        return labelling.make_sample(split, index, seed, self.cam, self.cfg.depth_scale, self.env, frame,
-                                     extra={"robot": episode.state})
+        sample = labelling.make_sample(split, index, seed, self.cam, self.cfg.depth_scale, self.env, frame,
+                                       extra={"robot": episode.state})
+        sample.rgb = apply_effects(sample.rgb, self.cfg.effects, seed)  # the labels stay the clean scene's
+        return sample
 
     def _attempt(self, rng: np.random.Generator, ids: list[int], water_rng: np.random.Generator):
         """One draw of the frame's scene: ``(rgb, depth_raw, labels, masks, visibs)``, or why it failed."""
