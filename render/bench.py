@@ -61,6 +61,7 @@ class RenderBenchOptions:
     scene: str = "object"
     env: tuple[str, ...] = ("land", "surface", "underwater")
     executor: str = "local"
+    repeats: int = 3
 
 
 def bench_config(scene: str = "object", env: str = "land", antialias: str = "msaa"):
@@ -94,10 +95,6 @@ def throughput(count: int, workers: int, backend: str, scene: str = "object", en
     return out
 
 
-#: alternating repetitions of ``--executor ray``'s runs (the median of each is reported)
-RAY_REPEATS = 3
-
-
 def _median(values: list[float]) -> float:
     v = sorted(values)
     return v[len(v) // 2] if len(v) % 2 else 0.5 * (v[len(v) // 2 - 1] + v[len(v) // 2])
@@ -105,17 +102,17 @@ def _median(values: list[float]) -> float:
 
 def _run_ray(args: RenderBenchOptions, info: dict, worker_counts: list[int], result: dict) -> None:
     """``--executor ray``: local workers, Ray with driver-written and with task-written files, alternating
-    :data:`RAY_REPEATS` times per worker count (this machine's speed drifts by 10-20% between runs)."""
+    ``args.repeats`` times per worker count (this machine's speed drifts by 10-20% between runs)."""
     from pvbench.ray_support import session
 
     print(f"{'workers':>7} {'executor':>18} {'img/s':>7} {'steady img/s':>13} {'overhead':>9} {'steady overhead':>16}"
-          f"   (medians of {RAY_REPEATS} alternating runs)")
+          f"   (medians of {args.repeats} alternating runs)")
     result["ray"] = []
     modes = [("local", "driver"), ("ray", "driver"), ("ray", "shared")]
     for w in worker_counts:
         runs: dict[tuple[str, str], list[dict]] = {m: [] for m in modes}
         starts: list[float] = []
-        for _ in range(RAY_REPEATS):
+        for _ in range(args.repeats):
             for executor, files in modes:
                 if executor == "local":
                     r = throughput(args.count, w, info["backend"], antialias=args.antialias)
@@ -132,7 +129,7 @@ def _run_ray(args: RenderBenchOptions, info: dict, worker_counts: list[int], res
         local = med[("local", "driver")]
         for (executor, files), m in med.items():
             row = {"workers": w, "executor": executor, "files": files if executor == "ray" else None,
-                   "images": args.count, "repeats": RAY_REPEATS, **{k: round(v, 2) for k, v in m.items()},
+                   "images": args.count, "repeats": args.repeats, **{k: round(v, 2) for k, v in m.items()},
                    "runs": runs[(executor, files)]}
             label = "local" if executor == "local" else f"ray, {files} files"
             if executor == "ray":

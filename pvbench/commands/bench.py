@@ -51,15 +51,20 @@ def _render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--executor", default="local", choices=["local", "ray"],
                         help="ray: time Ray tasks (files written by the driver, and by the tasks) against local "
                              "workers at each worker count, and report the overhead (the ray extra)")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="with --executor ray: alternating runs per mode, medians reported (3)")
 
 
 def _render_run(args: argparse.Namespace) -> int:
     from pvbench.render.bench import RenderBenchOptions, run
 
+    if args.repeats < 1:
+        raise PvbenchError(f"--repeats must be >= 1, got {args.repeats}")
+
     return run(RenderBenchOptions(
         count=args.count, workers=_ints(args.workers, "--workers", "1,2"), renders=args.renders,
         backend=args.backend, json=args.json, skip_memory=args.skip_memory, antialias=args.antialias,
-        scene=args.scene, env=_list(args.env) or (), executor=args.executor,
+        scene=args.scene, env=_list(args.env) or (), executor=args.executor, repeats=args.repeats,
     ))
 
 

@@ -94,3 +94,19 @@ def test_a_local_instance_listens_on_the_loopback_address_only():
         assert ray.cluster_resources().get("CPU") == 2
         assert {n["NodeManagerAddress"] for n in ray.nodes()} == {"127.0.0.1"}
     assert not ray.is_initialized()
+
+
+@pytest.mark.slow
+def test_bench_render_on_ray_reports_its_overhead(tmp_path):
+    import json
+
+    out = tmp_path / "bench.json"
+    assert main(["bench", "render", "--executor", "ray", "--count", "4", "--workers", "1", "--repeats", "1",
+                 "--skip-memory", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["ray"]
+    assert [(r["executor"], r["files"]) for r in rows] == [("local", None), ("ray", "driver"), ("ray", "shared")]
+    local = rows[0]["images_per_s"]
+    for r in rows[1:]:
+        assert r["images_per_s"] > 0 and r["ray_start_s"] > 0
+        assert r["overhead"] == pytest.approx(1 - r["images_per_s"] / local, abs=2e-3)
+    assert main(["bench", "render", "--executor", "ray", "--repeats", "0"]) == 2
