@@ -66,6 +66,13 @@ class RenderConfig:
             counts them, so a truncated target's occluders hide only the rest
             of its requested occlusion, and one truncated beyond its request
             is drawn again.
+        distractors: (min, max) objects per image that are not targets and
+            are never labelled (object scene): other objects of the set,
+            tinted primitives, and the meshes of ``distractor_dir``; each is
+            placed where its silhouette stays clear of every target's full
+            mask, so no target's labels or occlusion change.
+        distractor_dir: a folder of meshes (PLY, OBJ, STL, ...) added to the
+            distractors, scaled to 0.5-1.5 target diameters; None: none.
         effects: camera effects applied after the labels are measured
             (:mod:`pvbench.render.effects`; empty: none).
         antialias: ``"msaa"`` (4x multisampled colour pass, the default),
@@ -94,6 +101,8 @@ class RenderConfig:
     antialias: str = "msaa"
     truncation: float = 0.0
     effects: tuple[str, ...] = ()
+    distractors: tuple[int, int] = (0, 0)
+    distractor_dir: str | None = None
     extra: dict = field(default_factory=dict)
 
     def identity(self) -> dict:
@@ -112,4 +121,8 @@ class RenderConfig:
             d["effects"] = list(self.effects)
         else:
             del d["effects"]
+        if tuple(self.distractors) == (0, 0) and self.distractor_dir is None:
+            del d["distractors"], d["distractor_dir"]
+        else:
+            d["distractors"] = list(self.distractors)
         return d

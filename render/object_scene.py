@@ -33,6 +33,7 @@ Occlusion control and labelling are shared with the robot scene
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -59,6 +60,8 @@ DEPTH_EQ = 1e-4  # metres: "same surface" when comparing depths
 #: An occluder moved to its chosen place is re-rendered (not predicted from the
 #: shifted silhouette) when it comes this close to another target.
 CLEARANCE_PX = 4
+#: poses tried per distractor (``RenderConfig.distractors``) before it is left out
+DISTRACTOR_TRIES = 6
 
 
 def shift_mask(mask: np.ndarray, dx: int, dy: int) -> np.ndarray:
@@ -74,6 +77,25 @@ def _grow(mask: np.ndarray, px: int) -> np.ndarray:
     if not mask.any():
         return mask
     return cv2.dilate(mask.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)) > 0
+
+
+def load_distractors(folder: str | None) -> list:
+    """The meshes of a distractor folder (every PLY, OBJ, STL, OFF, GLB/GLTF file in it, sorted by name).
+
+    Units are guessed per file (millimetres when the diameter exceeds 10 file
+    units); the scene rescales each distractor anyway.
+    """
+    from pvbench.mesh import MESH_SUFFIXES, load_mesh
+
+    if folder is None:
+        return []
+    root = Path(folder)
+    if not root.is_dir():
+        raise PvbenchError(f"--distractors {folder}: not a folder")
+    files = sorted(p for p in root.iterdir() if p.suffix.lower() in MESH_SUFFIXES and p.is_file())
+    if not files:
+        raise PvbenchError(f"--distractors {folder}: no mesh file ({', '.join(MESH_SUFFIXES)}) in it")
+    return [load_mesh(p, units="auto") for p in files]
 
 
 def target_key(obj_id: int) -> str:
@@ -109,6 +131,14 @@ class ObjectScene:
             self.engine.add_mesh(key, mesh, color_factor=True)
             prim[key] = mesh.diameter
         self.primitive_keys = prim
+        #: a user's distractor meshes (``RenderConfig.distractor_dir``): key -> diameter
+        self.distractor_keys = {}
+        for i, mesh in enumerate(load_distractors(config.distractor_dir)):
+            key = f"distractor-{i}"
+            self.engine.add_mesh(key, mesh, color_factor=mesh.colors is None)
+            self.distractor_keys[key] = mesh.diameter
+        #: the nodes whose colour is a per-image tint (primitives, uncoloured distractor meshes)
+        self.engine_tints = set(self.engine._materials)
         self.backgrounds = make_backgrounds(config.backgrounds)
 
     def gl_info(self) -> dict:
@@ -149,7 +179,41 @@ class ObjectScene:
                                  "a target is truncated by the border beyond its occlusion")
         if failed:
             return failed
+        if self.cfg.distractors[1] > 0:
+            self._place_distractors(rng, targets, shown, used_keys)
         return self._final_pass(rng, targets, shown, patches)
+
+    def _place_distractors(self, rng: np.random.Generator, targets: list[_Target], shown: list[str],
+                           used: set[str]) -> None:
+        """Add ``cfg.distractors`` unlabelled objects, each where its silhouette is clear of every target's full mask.
+
+        A distractor that finds no such place in :data:`DISTRACTOR_TRIES` poses is left out.
+        """
+        eng, cam = self.engine, self.cam
+        lo, hi = self.cfg.distractors
+        keep_out = _grow(np.logical_or.reduce([t.full for t in targets]), CLEARANCE_PX)
+        d_target = float(np.mean([self.models.mesh(t.obj_id).diameter for t in targets]))
+        z_lo, z_hi = self.cfg.distance
+        for _ in range(int(rng.integers(lo, hi + 1))):
+            pool = [(k, d, False) for k, d in self._context(used).object_keys.items()]
+            pool += [(k, d, True) for k, d in self.primitive_keys.items() if k not in used]
+            pool += [(k, d, True) for k, d in self.distractor_keys.items() if k not in used]
+            if not pool:
+                return
+            key, diameter, rescale = pool[int(rng.integers(len(pool)))]
+            scale = rng.uniform(0.5, 1.5) * d_target / diameter if rescale else 1.0
+            if key in self.engine_tints:
+                eng.set_tint(key, [*rng.uniform(0.15, 0.9, 3), 1.0])
+            for _ in range(DISTRACTOR_TRIES):
+                z = rng.uniform(0.8 * z_lo, 1.6 * z_hi)
+                u, v = rng.uniform(0, cam.width), rng.uniform(0, cam.height)
+                R = random_view_rotation(rng, upper_hemisphere=False, max_inplane=np.pi)
+                eng.place(key, make_transform(R, [(u - cam.cx) * z / cam.fx, (v - cam.cy) * z / cam.fy, z]), scale)
+                sil = eng.render_mask([key])
+                if sil.sum() >= 30 and not (sil & keep_out).any():
+                    shown.append(key)
+                    used.add(key)
+                    break
 
     def _measure_targets(self, rng: np.random.Generator, ids: list[int]) -> list[_Target] | str:
         """Targets posed and measured alone (full mask, depth, whole projection), or why not."""

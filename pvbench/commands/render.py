@@ -72,6 +72,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="largest share of a target's silhouette that may lie outside the image (0: none); "
                         "the pixels beyond the border count towards its occlusion, as in BOP, so --occlusion's "
                         "maximum bounds the truncation too")
+    p.add_argument("--distractor-count", default="0", metavar="N|MIN:MAX",
+                   help="unlabelled objects per image (object scene): other objects of the set, tinted primitives "
+                        "and --distractors meshes, each clear of every target (0)")
+    p.add_argument("--distractors", type=Path, metavar="DIR",
+                   help="a folder of your own meshes (PLY, OBJ, STL, ...) to add to the distractors")
     p.add_argument("--effects", default="none", metavar="LIST",
                    help="camera effects after the labels: all, none (default) or some of defocus, motion, exposure, "
                         "noise, white-balance, jpeg; each applied to half of the images, strengths drawn per image")
@@ -115,6 +120,14 @@ def build_config(args: argparse.Namespace):
         inplane["max_inplane_deg"] = float(args.inplane)
     if not 0.0 <= args.truncation < 1.0:
         raise PvbenchError(f"--truncation {args.truncation:g}: expected a share of the box in [0, 1)")
+    n_dis = _range(args.distractor_count, "distractor-count", int)
+    if n_dis[0] < 0:
+        raise PvbenchError(f"--distractor-count '{args.distractor_count}': expected counts >= 0")
+    if args.distractors is not None and n_dis[1] == 0:
+        raise PvbenchError("--distractors DIR adds meshes to the distractors; say how many per image with "
+                           "--distractor-count N or MIN:MAX")
+    if n_dis[1] > 0 and args.scene != "object":
+        raise PvbenchError("--distractor-count applies to the object scene; the robot scene has its environment's props")
     n_occ = _range(args.occluders_per_target, "occluders-per-target", int)
     if n_occ[0] < 1:
         raise PvbenchError("--occluders-per-target: at least 1")
@@ -135,6 +148,8 @@ def build_config(args: argparse.Namespace):
         antialias=args.antialias,
         truncation=float(args.truncation),
         effects=parse_effects(args.effects),
+        distractors=n_dis,
+        distractor_dir=str(args.distractors.resolve()) if args.distractors else None,
         **inplane,
     )
 
@@ -149,6 +164,10 @@ def run(args: argparse.Namespace) -> int:
     cfg = build_config(args)
     if args.backgrounds:
         make_backgrounds(args.backgrounds)  # a folder without images fails here, before anything is written
+    if args.distractors:
+        from pvbench.render.object_scene import load_distractors
+
+        load_distractors(cfg.distractor_dir)  # likewise an empty folder or an unreadable mesh
     splits = [s.strip() for s in args.split.split(",") if s.strip()]
     if args.count < 1:
         raise PvbenchError(f"--count must be >= 1, got {args.count}")
