@@ -71,8 +71,11 @@ def refine(h: Tensor, pool: Pool, tan_t: float, iterations: int, rho: Tensor | N
         hy = h[:, 1:].to(torch.float32)
         dx = hx - pool.xs
         dy = hy - pool.ys
-        need_d = iterations > 0 and (rho is not None or distance_power > 0)
-        d = torch.hypot(dx, dy) if need_d else None
+        d = torch.hypot(dx, dy) if (iterations > 0 and rho is not None) else None
+        inv_d = None  # the angular weight max(|h - p|, min_distance) ** -power
+        if iterations > 0 and distance_power > 0:
+            d2 = (dx * dx).addcmul_(dy, dy).clamp_min_(min_distance * min_distance)
+            inv_d = d2.reciprocal_() if distance_power == 2 else d2.pow_(-0.5 * distance_power)
         cross = torch.mul(dx, vy, out=pool.V[:, 2])
         cross.addcmul_(dy, vx, value=-1.0)  # (h - p) x v
         dot = dx.mul_(vx).addcmul_(dy, vy)  # (h - p) . v
@@ -80,9 +83,9 @@ def refine(h: Tensor, pool: Pool, tan_t: float, iterations: int, rho: Tensor | N
         count = w.sum(1)
         if iterations == 0:
             break
-        if d is not None and distance_power > 0:  # angular residuals: |n . (h - p)| / |h - p|
-            w.mul_(d.clamp_min(min_distance).pow_(-distance_power))
-        if d is not None and rho is not None:
+        if inv_d is not None:  # angular residuals: |n . (h - p)| / |h - p|
+            w.mul_(inv_d)
+        if d is not None:
             if pool.okf is not None:
                 d.add_((1.0 - pool.okf) * 1e30)
             w.mul_(kernel(d, rho.view(-1, 1)))
