@@ -46,8 +46,11 @@ def test_a_dead_worker_is_retried_and_a_killed_run_resumes(local, tmp_path):
     assert marker.exists(), "the task of image 3 never killed its worker"
     assert tree_digest(retried) == tree_digest(local)
 
+    longer = [*BASE, "--count", "16"]  # the last --count wins: room to kill the run half-way
+    reference = tmp_path / "reference"
+    assert main([*longer, "--out", str(reference)]) == 0
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "pvbench.cli", *BASE, *RAY, "--out", str(out)]
+    cmd = [sys.executable, "-m", "pvbench.cli", *longer, *RAY, "--out", str(out)]
     run = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     rgb = out / "train" / "000000" / "rgb"
     deadline = time.time() + 180
@@ -55,11 +58,11 @@ def test_a_dead_worker_is_retried_and_a_killed_run_resumes(local, tmp_path):
         time.sleep(0.05)
     os.killpg(run.pid, signal.SIGKILL)  # the driver and the Ray instance it started
     run.wait()
-    assert len(list(rgb.glob("*.png"))) < 6, "killed too late to test resuming"
-    resumed = cli(*BASE, *RAY, "--out", str(out))
+    assert len(list(rgb.glob("*.png"))) < 16, "killed too late to test resuming"
+    resumed = cli(*longer, *RAY, "--out", str(out))
     assert resumed.returncode == 0, resumed.stderr
     assert not [p for p in out.rglob("*") if ".tmp-" in p.name]
-    assert tree_digest(out) == tree_digest(local)
+    assert tree_digest(out) == tree_digest(reference)
 
 
 def test_an_unreachable_address_is_a_clear_error_and_writes_nothing(tmp_path):
