@@ -362,7 +362,7 @@ def _run_jobs_on_ray(jobs: list[_Job], address: str | None, cpus: int, **kw) -> 
     overlays into the results folder, so every node must see the workspace (one
     machine, or a shared filesystem); the results file is written by the caller.
     """
-    from pvbench.ray_support import session
+    from pvbench.ray_support import result, session
 
     with session(address, cpus) as ray:
         task = ray.remote(num_cpus=1, max_retries=3)(_run_job)
@@ -375,11 +375,5 @@ def _run_jobs_on_ray(jobs: list[_Job], address: str | None, cpus: int, **kw) -> 
         rows: list[dict] = []
         for per_job in refs:
             for ref in per_job:
-                try:
-                    rows += ray.get(ref)
-                except ray.exceptions.RayError as exc:
-                    cause = getattr(exc, "cause", None)
-                    if isinstance(cause, PvbenchError):
-                        raise cause from None
-                    raise PvbenchError(f"a Ray evaluation task failed: {exc}") from None
+                rows += result(ray, ref, "a Ray evaluation task")
         return rows

@@ -22,7 +22,7 @@ from contextlib import contextmanager
 
 from pvbench.errors import PvbenchError
 
-__all__ = ["EXECUTORS", "INSTALL_HINT", "check_reachable", "import_ray", "session"]
+__all__ = ["EXECUTORS", "INSTALL_HINT", "check_reachable", "import_ray", "result", "session"]
 
 #: where the work of ``render`` and ``evaluate`` runs
 EXECUTORS = ("local", "ray")
@@ -99,3 +99,14 @@ def session(address: str | None = None, num_cpus: int | None = None) -> Iterator
         yield ray
     finally:
         ray.shutdown()
+
+
+def result(ray, ref, what: str):
+    """``ray.get(ref)``; a task's own :class:`PvbenchError` is raised as it is, any other failure as one naming ``what``."""
+    try:
+        return ray.get(ref)
+    except ray.exceptions.RayError as exc:
+        cause = getattr(exc, "cause", None)
+        if isinstance(cause, PvbenchError):
+            raise cause from None
+        raise PvbenchError(f"{what} failed: {exc}") from None

@@ -33,6 +33,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from statistics import median
 
 
 @dataclass(frozen=True)
@@ -95,11 +96,6 @@ def throughput(count: int, workers: int, backend: str, scene: str = "object", en
     return out
 
 
-def _median(values: list[float]) -> float:
-    v = sorted(values)
-    return v[len(v) // 2] if len(v) % 2 else 0.5 * (v[len(v) // 2 - 1] + v[len(v) // 2])
-
-
 def _run_ray(args: RenderBenchOptions, info: dict, worker_counts: list[int], result: dict) -> None:
     """``--executor ray``: local workers, Ray with driver-written and with task-written files, alternating
     ``args.repeats`` times per worker count (this machine's speed drifts by 10-20% between runs)."""
@@ -123,8 +119,8 @@ def _run_ray(args: RenderBenchOptions, info: dict, worker_counts: list[int], res
                         r = throughput(args.count, w, info["backend"], antialias=args.antialias, executor=executor,
                                        ray_files=files)
                 runs[(executor, files)].append(r)
-        start_s = _median(starts)
-        med = {m: {k: _median([r[k] for r in rs]) for k in ("images_per_s", "steady_images_per_s")}
+        start_s = median(starts)
+        med = {m: {k: median([r[k] for r in rs]) for k in ("images_per_s", "steady_images_per_s")}
                for m, rs in runs.items()}
         local = med[("local", "driver")]
         for (executor, files), m in med.items():

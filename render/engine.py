@@ -177,6 +177,10 @@ class Engine:
     def has(self, key: str) -> bool:
         return key in self._nodes
 
+    def tinted_keys(self) -> set[str]:
+        """The nodes registered with ``color_factor`` (their colour is set by :meth:`set_tint`)."""
+        return set(self._materials)
+
     def set_tint(self, key: str, rgba) -> None:
         self._materials[key].baseColorFactor = np.asarray(rgba, dtype=np.float64)
 

@@ -387,7 +387,7 @@ def _render_on_ray(job: RenderJob, cfg: RenderConfig, backend: str, split: str, 
     At most four tasks per cluster CPU are in flight, so the object store holds
     a bounded number of finished images however large the split.
     """
-    from pvbench.ray_support import session
+    from pvbench.ray_support import result, session
 
     with session(job.ray_address, job.workers) as ray:
         opts = dict(num_cpus=1, max_retries=RAY_TASK_RETRIES, retry_exceptions=False)
@@ -412,14 +412,8 @@ def _render_on_ray(job: RenderJob, cfg: RenderConfig, backend: str, split: str, 
             done, rest = ray.wait(inflight, num_returns=1)
             inflight[:] = rest
             for ref in done:
-                try:
-                    index, label, files = ray.get(ref)
-                except ray.exceptions.RayError as exc:
-                    cause = getattr(exc, "cause", None)
-                    if isinstance(cause, PvbenchError):
-                        raise cause from None
-                    raise PvbenchError(f"a Ray render task of {split} failed (after up to {RAY_TASK_RETRIES} "
-                                       f"retries): {exc}") from None
+                index, label, files = result(ray, ref, f"a Ray render task of {split} (after up to "
+                                                       f"{RAY_TASK_RETRIES} retries)")
                 if files is not None:
                     write_encoded_files(job.out, files)
                 record(index, label)

@@ -42,7 +42,6 @@ from pvbench.dataset.labels import Sample
 from pvbench.dataset.models import ModelSet
 from pvbench.errors import PvbenchError
 from pvbench.geometry.bbox import bbox_corners
-from pvbench.geometry.camera import project_points
 from pvbench.geometry.rotations import random_view_rotation
 from pvbench.geometry.transforms import make_transform
 from pvbench.occluders.kinds import OCCLUDER_KINDS, Occluder3D, OccluderContext, Patch, primitive_meshes
@@ -138,7 +137,7 @@ class ObjectScene:
             self.engine.add_mesh(key, mesh, color_factor=mesh.colors is None)
             self.distractor_keys[key] = mesh.diameter
         #: the nodes whose colour is a per-image tint (primitives, uncoloured distractor meshes)
-        self.engine_tints = set(self.engine._materials)
+        self.engine_tints = self.engine.tinted_keys()
         self.backgrounds = make_backgrounds(config.backgrounds)
 
     def gl_info(self) -> dict:
@@ -273,12 +272,8 @@ class ObjectScene:
                 u, v = rng.uniform(0, cam.width), rng.uniform(0, cam.height)
                 t = np.array([(u - cam.cx) * z / cam.fx, (v - cam.cy) * z / cam.fy, z])
                 T = make_transform(R, t)
-                if self.cfg.truncation > 0:
-                    mesh = self.models.mesh(obj_id)
-                    box = oc.truncated_box_apart(cam.K, T, mesh.vertices, mesh.faces, cam.width, cam.height, boxes,
-                                                 self.cfg.truncation)
-                else:
-                    box = oc.box_apart(project_points(cam.K, T, corners), boxes, cam.width, cam.height)
+                box = oc.target_box(cam.K, T, self.models.mesh(obj_id), corners, cam.width, cam.height, boxes,
+                                    self.cfg.truncation)
                 if box is None:
                     continue
                 boxes.append(box)

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from pvbench.errors import PvbenchError
+from pvbench.geometry.camera import project_points
 from pvbench.occluders.kinds import Patch
 from pvbench.occluders.placement import choose_shift, max_cover, paste_region, pixels_to_hide, share_goals
 
@@ -106,6 +107,19 @@ def _apart(box: Box, boxes: list[Box]) -> Box | None:
     if any(x0 < b[2] and b[0] < x1 and y0 < b[3] and b[1] < y1 for b in boxes):
         return None
     return box
+
+
+def target_box(K: np.ndarray, T: np.ndarray, mesh, corners: np.ndarray, width: int, height: int, boxes: list[Box],
+               truncation: float = 0.0, min_pixels: int = 30) -> Box | None:
+    """A target's image box at pose ``T`` when it may be placed (both scenes' test), else None.
+
+    ``truncation`` 0: its projected 3D box ``corners`` (8, 3) inside the image
+    (:func:`box_apart`); above 0: at most that share of its silhouette outside
+    (:func:`truncated_box_apart`). In both cases apart from ``boxes``.
+    """
+    if truncation > 0:
+        return truncated_box_apart(K, T, mesh.vertices, mesh.faces, width, height, boxes, truncation, min_pixels)
+    return box_apart(project_points(K, T, corners), boxes, width, height)
 
 
 #: the silhouette test of :func:`truncated_box_apart` rasterises at this fraction of the image's size

@@ -119,7 +119,7 @@ def build_config(args: argparse.Namespace):
             raise PvbenchError(f"--inplane {args.inplane:g}: expected degrees in [0, 180]")
         inplane["max_inplane_deg"] = float(args.inplane)
     if not 0.0 <= args.truncation < 1.0:
-        raise PvbenchError(f"--truncation {args.truncation:g}: expected a share of the box in [0, 1)")
+        raise PvbenchError(f"--truncation {args.truncation:g}: expected a share of the silhouette in [0, 1)")
     n_dis = _range(args.distractor_count, "distractor-count", int)
     if n_dis[0] < 0:
         raise PvbenchError(f"--distractor-count '{args.distractor_count}': expected counts >= 0")

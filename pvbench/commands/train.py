@@ -142,7 +142,7 @@ def _launch_ddp(args: argparse.Namespace) -> int:
                            "or --ddp without torchrun")
     argv = list(getattr(args, "_argv", None) or sys.argv[1:])
     rest, skip = [], False
-    for i, a in enumerate(argv):  # drop --ddp N / --ddp=N
+    for a in argv:  # drop --ddp N / --ddp=N
         if skip:
             skip = False
             continue

@@ -17,7 +17,7 @@ import numpy as np
 
 from pvbench.dataset.models import ModelSet
 from pvbench.geometry.bbox import bbox_corners
-from pvbench.geometry.camera import Camera, project_points
+from pvbench.geometry.camera import Camera
 from pvbench.geometry.rotations import axis_angle_to_matrix, random_rotation
 from pvbench.geometry.transforms import make_transform
 from pvbench.render import occlusion_control as oc
@@ -127,11 +127,8 @@ class TargetLayout:
         Xc = corners @ T_c[:3, :3].T + T_c[:3, 3]
         if Xc[:, 2].min() < MIN_CLEARANCE + 0.1:
             return None
-        if self.cfg.truncation > 0:
-            mesh = self.models.mesh(obj_id)
-            return oc.truncated_box_apart(cam.K, T_c, mesh.vertices, mesh.faces, cam.width, cam.height, boxes,
-                                          self.cfg.truncation, MIN_PIXELS)
-        return oc.box_apart(project_points(cam.K, T_c, corners), boxes, cam.width, cam.height)
+        return oc.target_box(cam.K, T_c, self.models.mesh(obj_id), corners, cam.width, cam.height, boxes,
+                             self.cfg.truncation, MIN_PIXELS)
 
     def float_targets(self, rng: np.random.Generator, targets: list[Target], owner: np.ndarray,
                       depth: np.ndarray, view: View) -> bool:
