@@ -200,6 +200,24 @@ def test_two_stage_prediction(crop_model, duck_root) -> None:
     assert p2.mask.shape == (480, 640) or "first pass" in p2.reason
 
 
+def test_first_pass_scale_sets_the_whole_image_input_only(crop_model, duck_root) -> None:
+    ds = BopDataset(duck_root, "train")
+    sample, cam = ds.load(0, depth=False), ds.labels[0].camera
+    p = Predictor(crop_model, device="cpu", first_pass_scale=0.2)
+    assert p.first_input.input_scale == 0.2 and p.label == "pvnet:first0.2"
+    assert p.meta.input.input_scale != 0.2  # the crops keep the training scale
+    seen = []
+    real = p._network
+    p._network = lambda x: (seen.append(tuple(x.shape[2:])), real(x))[1]
+    p.predict(sample.rgb, cam)
+    assert seen[0][0] <= 0.2 * 480 + 8 and seen[0][1] <= 0.2 * 640 + 8  # padded to a multiple of 8
+    assert all(shape == (64, 64) for shape in seen[1:])
+    with pytest.raises(PvbenchError, match="first_pass_scale must be"):
+        Predictor(crop_model, device="cpu", first_pass_scale=5.0)
+    with pytest.raises(PvbenchError, match="whole-image pass of a two-stage model"):
+        Predictor(crop_model, device="cpu", pipeline="full", first_pass_scale=0.3)
+
+
 def test_two_stage_needs_a_crop_model(tmp_path, duck_root) -> None:
     out = tmp_path / "m"
     train(TrainOptions(variant="pvnet", objects=("duck",), profile="tiny", data=duck_root, out=out,
