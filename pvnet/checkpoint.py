@@ -129,6 +129,9 @@ class CheckpointMeta:
         step, total_steps, epoch: progress.
         finished: True once ``step == total_steps``.
         elapsed_s: training wall time so far (over resumes).
+        cpu_s: CPU time of the training process so far (over resumes; every
+            thread, data-loader processes not counted): unlike the wall time,
+            it does not grow while the run is paused or shares the cores.
         extra: free-form (device, versions ...).
     """
 
@@ -144,6 +147,7 @@ class CheckpointMeta:
     epoch: int = 0
     finished: bool = False
     elapsed_s: float = 0.0
+    cpu_s: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -172,6 +176,7 @@ class CheckpointMeta:
             "epoch": self.epoch,
             "finished": self.finished,
             "elapsed_s": self.elapsed_s,
+            "cpu_s": self.cpu_s,
             "extra": self.extra,
         })
 
@@ -205,6 +210,7 @@ class CheckpointMeta:
             epoch=int(raw.get("epoch", 0)),
             finished=bool(raw.get("finished", False)),
             elapsed_s=float(raw.get("elapsed_s", 0.0)),
+            cpu_s=float(raw.get("cpu_s", 0.0)),
             extra=dict(raw.get("extra", {})),
         )
 

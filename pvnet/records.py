@@ -84,6 +84,7 @@ def write_description(out: Path, meta: CheckpointMeta, profile: Profile, log_pat
         "epoch": meta.epoch,
         "finished": meta.finished,
         "wall_time_s": round(meta.elapsed_s, 3),
+        "cpu_time_s": round(meta.cpu_s, 3),
         "device": str(device),
         "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
         "precision": "bf16 autocast" if resolve_amp(profile.amp, device) else "fp32",

@@ -489,8 +489,8 @@ def _build_model(opts: TrainOptions, setup: _Setup, resuming: bool) -> tuple[nn.
 
 
 def _restore(model: nn.Module, optimizer: torch.optim.Optimizer, state: LoadedCheckpoint | None,
-             setup: _Setup, ema: nn.Module | None = None, write: bool = True) -> tuple[int, float]:
-    """Load a resumed run's weights, optimizer and log (or start an empty log); ``(start step, elapsed s)``.
+             setup: _Setup, ema: nn.Module | None = None, write: bool = True) -> tuple[int, float, float]:
+    """Load a resumed run's weights, optimizer and log (or start an empty log); ``(start step, wall s, CPU s)``.
 
     ``write`` False (data-parallel ranks other than 0): load, but leave the folder and the log alone.
     """
@@ -498,7 +498,7 @@ def _restore(model: nn.Module, optimizer: torch.optim.Optimizer, state: LoadedCh
         if write:
             setup.out.mkdir(parents=True, exist_ok=True)
             rewrite_log(setup.log, [])
-        return 0, 0.0
+        return 0, 0.0, 0.0
     if ema is not None:
         if state.trained_state is None:
             raise PvbenchError(f"{setup.checkpoint}: no optimised weights beside the average to resume from")
@@ -515,18 +515,18 @@ def _restore(model: nn.Module, optimizer: torch.optim.Optimizer, state: LoadedCh
     start_step = state.meta.step
     if write:
         rewrite_log(setup.log, read_log(setup.log, up_to=start_step))
-    return start_step, state.meta.elapsed_s
+    return start_step, state.meta.elapsed_s, state.meta.cpu_s
 
 
 def _meta(opts: TrainOptions, setup: _Setup, init_meta: CheckpointMeta | None, step: int,
-          elapsed: float) -> CheckpointMeta:
-    """The checkpoint's metadata at optimiser step ``step``, ``elapsed`` seconds into the run."""
+          elapsed: float, cpu: float = 0.0) -> CheckpointMeta:
+    """The checkpoint's metadata at optimiser step ``step``, ``elapsed`` wall (``cpu`` CPU) seconds into the run."""
     return CheckpointMeta(
         variant=opts.variant, model_config=setup.model_config,
         objects=tuple(ObjectRef(n, i) for n, i in zip(setup.names, setup.obj_ids)), input=setup.spec,
         train_config=setup.run_config, config_hash=setup.run_hash, data=setup.data_info, step=step,
         total_steps=setup.total_steps, epoch=step // setup.steps_per_epoch, finished=step >= setup.total_steps,
-        elapsed_s=elapsed,
+        elapsed_s=elapsed, cpu_s=cpu,
         extra={"device": str(setup.device), "pvbench_version": __version__, "torch_version": torch.__version__,
                "profile": setup.profile.name, "strategy": opts.strategy,
                "init_from_variant": init_meta.variant if init_meta else None,
@@ -538,11 +538,18 @@ def _meta(opts: TrainOptions, setup: _Setup, init_meta: CheckpointMeta | None, s
 
 
 def run_deviations(opts: TrainOptions, profile: Profile) -> list[str]:
-    """Where this run departs from the papers its profile follows (said in the log, model.json and tables)."""
+    """Where this run departs from the papers its profile follows, or from the length the profile's
+    other variants share (said in the log, model.json and tables)."""
     out = []
     if profile.name == "paper" and opts.backbone_weights is None and opts.init_from is None:
         out.append("paper profile without ImageNet weights: the encoder starts from scratch, where both papers "
                    "start from an ImageNet-pretrained ResNet-18 (--backbone-weights FILE)")
+    shared = get_profile(profile.name) if profile.name in list_profiles() else None
+    if (shared is not None and opts.strategy == "full" and "steps" not in opts.overrides
+            and "epochs" not in opts.overrides and shared.steps and profile.steps
+            and profile.steps != shared.steps):
+        out.append(f"{profile.name} profile: {profile.steps:,} steps, where its other variants train "
+                   f"{shared.steps:,} (the same time budget; {opts.variant} computes fewer steps per second)")
     return out
 
 
@@ -581,7 +588,7 @@ def train(opts: TrainOptions) -> TrainResult:
             optimizer = torch.optim.Adam(params, lr=setup.profile.lr, weight_decay=setup.profile.weight_decay,
                                          fused=setup.device.type in ("cpu", "cuda"))
             ema = weight_average(model, setup.profile.ema_decay)
-            start_step, elapsed_before = _restore(model, optimizer, resume_state, setup, ema, write=main)
+            start_step, elapsed_before, cpu_before = _restore(model, optimizer, resume_state, setup, ema, write=main)
             deviations = run_deviations(opts, setup.profile)
             if main:
                 _note_deviations(setup.log, deviations)
@@ -593,12 +600,13 @@ def train(opts: TrainOptions) -> TrainResult:
                 net = DistributedDataParallel(model, device_ids=ids)
                 distributed.barrier()  # rank 0 has set the folder up before any rank steps
             loop = TrainingLoop(_loop_settings(opts, setup), model, optimizer, setup.dataset, ema, dist=ctx, net=net)
-            t_start = time.perf_counter()
+            t_start, cpu_start = time.perf_counter(), time.process_time()
 
             def save(step: int) -> None:
                 if not main:
                     return
-                meta = _meta(opts, setup, init_meta, step, elapsed_before + time.perf_counter() - t_start)
+                meta = _meta(opts, setup, init_meta, step, elapsed_before + time.perf_counter() - t_start,
+                             cpu_before + time.process_time() - cpu_start)
                 if ema is None:
                     save_checkpoint(setup.checkpoint, model, meta, optimizer)
                 else:

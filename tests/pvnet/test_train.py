@@ -441,6 +441,22 @@ def test_the_paper_profile_without_imagenet_weights_says_so(tmp_path):
     assert run_deviations(TrainOptions(**base), get_profile("cpu")) == []
 
 
+def test_a_variant_with_fewer_steps_in_a_profile_says_so(tmp_path):
+    """cos-pvnet's cpu run is shorter than the other variants' (the same 30-minute budget): said, and the
+    numbers come from the profile, so they cannot drift from what is trained."""
+    from pvbench.pvnet.train import TrainOptions, _resolve_profile, get_profile, run_deviations
+
+    base = dict(objects=("duck",), data=tmp_path, profile="cpu")
+    cos = TrainOptions(variant="cos-pvnet", **base)
+    profile = _resolve_profile(cos)
+    assert profile.steps < get_profile("cpu").steps == _resolve_profile(TrainOptions(variant="pvnet", **base)).steps
+    (note,) = run_deviations(cos, profile)
+    assert f"{profile.steps:,} steps" in note and f"{get_profile('cpu').steps:,}" in note
+    # the user's own length is not the profile's budget: nothing to say
+    own = TrainOptions(variant="cos-pvnet", overrides={"steps": 100}, **base)
+    assert run_deviations(own, _resolve_profile(own)) == []
+
+
 def test_sigterm_saves_a_checkpoint_that_resumes(data: Path, tmp_path: Path) -> None:
     """`kill` (SIGTERM) stops `pvbench train` as Ctrl-C does: the state is saved and --resume finishes the run."""
     import signal
@@ -461,11 +477,17 @@ def test_sigterm_saves_a_checkpoint_that_resumes(data: Path, tmp_path: Path) -> 
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "interrupted; continue with the same options and --resume" in err and "Traceback" not in err
-    step = load_checkpoint(out).meta.step
-    assert 3 <= step < 300, step
+    killed = load_checkpoint(out).meta
+    assert 3 <= killed.step < 300, killed.step
+    assert killed.cpu_s > 0 and killed.elapsed_s > 0
     done = subprocess.run([*args, "--resume"], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
-    assert load_checkpoint(out).meta.step == 300
+    meta = load_checkpoint(out).meta
+    assert meta.step == 300
+    # wall and CPU time add up over the resume, and model.json reports both
+    assert meta.cpu_s > killed.cpu_s and meta.elapsed_s > killed.elapsed_s
+    described = json.loads((out / "model.json").read_text())
+    assert described["cpu_time_s"] == round(meta.cpu_s, 3) and described["wall_time_s"] == round(meta.elapsed_s, 3)
     assert [r["step"] for r in _log(out)] == list(range(1, 301))
 
 
