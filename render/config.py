@@ -51,7 +51,20 @@ class RenderConfig:
             field much harder to learn: a 3,000-step ``cpu`` pvnet on duck
             reached a median keypoint error of 22.4 px at +-180 and 12.4 px at
             +-45 (docs/results.md).
-        lights: (min, max) directional lights.
+        lights: (min, max) lights per image.
+        light_kinds: the kinds each light is drawn from: ``"directional"``
+            (the default: from the camera's side, anywhere), ``"point"`` and
+            ``"spot"`` (at a random position 0.4-1.5 m from the targets on the
+            camera's side; a spot aims at a target, cone 15-40 degrees), with
+            random colour and intensity (object scene).
+        shadows: the directional and spot lights cast shadows (shadow maps;
+            object scene).
+        ambient: ``"flat"`` (grey, 0.15-0.5) or ``"environment"``: the same
+            strength in the mean colour of the image's background, as an
+            environment map's diffuse light would tint the objects (object scene).
+        metallic, roughness: (min, max) of each object's material factors,
+            drawn per object and image; None keeps every mesh's own (the
+            objects' 0.2 / 0.8, the primitives' 0 / 0.8; object scene).
         backgrounds: folder of background images, or None for procedural ones.
         depth_scale: millimetres per depth unit in the PNG.
         tolerance: a target is kept only when its measured occlusion is within this of the request.
@@ -91,6 +104,11 @@ class RenderConfig:
     views: str = "upper"
     max_inplane_deg: float = 45.0
     lights: tuple[int, int] = (1, 3)
+    light_kinds: tuple[str, ...] = ("directional",)
+    shadows: bool = False
+    ambient: str = "flat"
+    metallic: tuple[float, float] | None = None
+    roughness: tuple[float, float] | None = None
     backgrounds: str | None = None
     depth_scale: float = 0.1
     tolerance: float = 0.05
@@ -121,6 +139,16 @@ class RenderConfig:
             d["effects"] = list(self.effects)
         else:
             del d["effects"]
+        # the lighting and material fields, at their defaults, add nothing either
+        if tuple(self.light_kinds) == ("directional",):
+            del d["light_kinds"]
+        else:
+            d["light_kinds"] = list(self.light_kinds)
+        for k, default in (("shadows", False), ("ambient", "flat"), ("metallic", None), ("roughness", None)):
+            if d[k] == default:
+                del d[k]
+            elif isinstance(d[k], tuple):
+                d[k] = list(d[k])
         if tuple(self.distractors) == (0, 0) and self.distractor_dir is None:
             del d["distractors"], d["distractor_dir"]
         else:

@@ -48,19 +48,35 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pvbench.errors import PvbenchError
 from pvbench.geometry.bbox import bbox_corners
 from pvbench.geometry.camera import Camera, opencv_to_opengl_pose
 from pvbench.mesh import Mesh
 from pvbench.render.calibration import sampling_offset
 
 
+#: Light kinds of :class:`Light`; at most :data:`MAX_LIGHTS_PER_KIND` of each per image (pyrender's limit).
+LIGHT_KINDS = ("directional", "point", "spot")
+MAX_LIGHTS_PER_KIND = 4
+
+
 @dataclass
 class Light:
-    """A directional light: ``direction`` (3,) in the OpenCV camera frame (pointing from the light)."""
+    """A light in the OpenCV camera frame.
+
+    ``direction`` (3,): where a directional or spot light shines (pointing from
+    the light); ``position`` (3,), metres: where a point or spot light sits.
+    A directional light's radiance is ``intensity``; a point or spot light's
+    falls off as ``intensity / distance**2`` (pyrender's convention), and a
+    spot's also from its ``cone_deg`` (inner, outer) half-angles to zero.
+    """
 
     direction: np.ndarray
     color: np.ndarray  # (3,) in [0, 1]
     intensity: float
+    kind: str = "directional"
+    position: np.ndarray | None = None
+    cone_deg: tuple[float, float] = (10.0, 30.0)
 
 
 class Engine:
@@ -69,9 +85,13 @@ class Engine:
     Args:
         camera: intrinsics and image size.
         max_lights: directional light nodes kept in the scene.
+        shadows: colour passes (:meth:`render`) cast shadows from the
+            directional and spot lights (pyrender's shadow maps; point lights
+            cast none, which pyrender does not implement). Only the lights in
+            use are then in the scene, as every light node takes a shadow pass.
     """
 
-    def __init__(self, camera: Camera, max_lights: int = 3, antialias: bool = True):
+    def __init__(self, camera: Camera, max_lights: int = 3, antialias: bool = True, shadows: bool = False):
         import pyrender  # imported here: PYOPENGL_PLATFORM must be set first
 
         self._pr = pyrender
@@ -85,6 +105,10 @@ class Engine:
         inner._pvbench_region = None  # (x0, y0, x1, y1) top-down, end exclusive; None: full frame
         inner._configure_forward_pass_viewport = _configure_viewport.__get__(inner)
         inner._read_main_framebuffer = _read_framebuffer.__get__(inner)
+        inner._pvbench_shadow_box = None  # (centre (3,), radius) of the shown models, GL camera frame
+        inner._configure_shadow_mapping_viewport = _configure_shadow_viewport.__get__(inner)
+        inner._get_light_cam_matrices = _light_cam_matrices.__get__(inner)
+        self.shadows = shadows
         self._inner = inner
         # OSMesa has no framebuffer objects: one single-sample pass gives colour and depth
         self.antialias = antialias and self.renderer._platform.supports_framebuffers()
@@ -97,6 +121,13 @@ class Engine:
             self.scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=0.0), pose=np.eye(4))
             for _ in range(max_lights)
         ]
+        if shadows:  # no shadow pass for an unused light: the nodes join the scene per image
+            for node in self._lights:
+                self.scene.remove_node(node)
+        #: light nodes per kind beyond the fixed directional ones, made on first use, in the scene while used
+        self._pool: dict[str, list] = {kind: [] for kind in LIGHT_KINDS}
+        self._in_scene: list = []
+        self._default_material: dict[str, list[tuple[float, float]]] = {}
         self._nodes: dict[str, object] = {}
         self._materials: dict[str, object] = {}
         self._corners: dict[str, np.ndarray] = {}  # (8, 3) model-frame bounding box, metres
@@ -199,16 +230,79 @@ class Engine:
             node.mesh.is_visible = False
 
     def set_lights(self, lights: list[Light], ambient) -> None:
-        """Set up to ``max_lights`` directional lights and the ambient colour (3,)."""
+        """Set the image's lights and the ambient colour (3,).
+
+        Directional lights take the fixed nodes first (at most ``max_lights``
+        without shadows); point and spot lights, and directional ones beyond
+        those, take nodes that are in the scene only while used. At most
+        :data:`MAX_LIGHTS_PER_KIND` of each kind.
+        """
+        pr = self._pr
+        counts = {kind: sum(L.kind == kind for L in lights) for kind in LIGHT_KINDS}
+        unknown = sorted({L.kind for L in lights} - set(LIGHT_KINDS))
+        if unknown or max(counts.values(), default=0) > MAX_LIGHTS_PER_KIND:
+            raise PvbenchError(f"lights: kinds {', '.join(LIGHT_KINDS)}, at most {MAX_LIGHTS_PER_KIND} of each "
+                               f"(got {counts}{', unknown ' + ', '.join(unknown) if unknown else ''})")
         self.scene.ambient_light = np.asarray(ambient, dtype=np.float64)
+        for node in self._in_scene:
+            self.scene.remove_node(node)
+        self._in_scene = []
+        fixed = [L for L in lights if L.kind == "directional"][: len(self._lights)]
         for i, node in enumerate(self._lights):
-            if i < len(lights):
-                L = lights[i]
+            if i < len(fixed):
+                L = fixed[i]
                 node.light.color = np.asarray(L.color, dtype=np.float64)
                 node.light.intensity = float(L.intensity)
+                if self.shadows:
+                    self.scene.add_node(node)
+                    self._in_scene.append(node)
                 self.scene.set_pose(node, _light_pose(L.direction))
             else:
                 node.light.intensity = 0.0
+        used = {kind: 0 for kind in LIGHT_KINDS}
+        for L in lights:
+            if L.kind == "directional" and any(L is f for f in fixed):
+                continue
+            pool = self._pool[L.kind]
+            if used[L.kind] == len(pool):
+                if L.kind == "point":
+                    pool.append(pr.Node(light=pr.PointLight(color=np.ones(3), intensity=0.0), matrix=np.eye(4)))
+                elif L.kind == "spot":
+                    pool.append(pr.Node(light=pr.SpotLight(color=np.ones(3), intensity=0.0), matrix=np.eye(4)))
+                else:
+                    pool.append(pr.Node(light=pr.DirectionalLight(color=np.ones(3), intensity=0.0), matrix=np.eye(4)))
+            node = pool[used[L.kind]]
+            used[L.kind] += 1
+            node.light.color = np.asarray(L.color, dtype=np.float64)
+            node.light.intensity = float(L.intensity)
+            if L.kind == "spot":
+                inner, outer = (np.radians(float(a)) for a in L.cone_deg)
+                if not 0.0 <= inner < outer <= np.pi / 2:
+                    raise PvbenchError(f"spot light cone {L.cone_deg}: expected 0 <= inner < outer <= 90 degrees")
+                node.light.innerConeAngle, node.light.outerConeAngle = inner, outer
+            self.scene.add_node(node)
+            self._in_scene.append(node)
+            self.scene.set_pose(node, _light_pose(L.direction, L.position if L.kind != "directional" else None))
+
+    def material(self, key: str) -> tuple[float, float]:
+        """``(metallic, roughness)`` of node ``key``'s (first) material now."""
+        mat = self._nodes[key].mesh.primitives[0].material
+        return float(mat.metallicFactor), float(mat.roughnessFactor)
+
+    def set_material(self, key: str, metallic: float, roughness: float) -> None:
+        """Metallic and roughness factors of node ``key``'s materials (until :meth:`reset_materials`)."""
+        prims = self._nodes[key].mesh.primitives
+        if key not in self._default_material:
+            self._default_material[key] = [(p.material.metallicFactor, p.material.roughnessFactor) for p in prims]
+        for p in prims:
+            p.material.metallicFactor, p.material.roughnessFactor = float(metallic), float(roughness)
+
+    def reset_materials(self) -> None:
+        """Every material changed by :meth:`set_material` back to its own factors."""
+        for key, values in self._default_material.items():
+            for p, (m, r) in zip(self._nodes[key].mesh.primitives, values):
+                p.material.metallicFactor, p.material.roughnessFactor = m, r
+        self._default_material = {}
 
     # --- passes ----------------------------------------------------------------
 
@@ -218,14 +312,32 @@ class Engine:
         Depth is always centre-sampled; colour is antialiased when the engine is.
         """
         self._show_only(keys)
-        if not self.antialias:
-            return self.renderer.render(self.scene, flags=self._pr.RenderFlags.RGBA)
-        self._inner._pvbench_multisample = True
+        F = self._pr.RenderFlags
+        flags = F.RGBA
+        if self.shadows:
+            flags |= F.SHADOWS_DIRECTIONAL | F.SHADOWS_SPOT
+            self._inner._pvbench_shadow_box = self._shadow_box(keys)
         try:
-            color, _ = self.renderer.render(self.scene, flags=self._pr.RenderFlags.RGBA)
+            if not self.antialias:
+                return self.renderer.render(self.scene, flags=flags)
+            self._inner._pvbench_multisample = True
+            try:
+                color, _ = self.renderer.render(self.scene, flags=flags)
+            finally:
+                self._inner._pvbench_multisample = False
         finally:
-            self._inner._pvbench_multisample = False
-        return color, self.renderer.render(self.scene, flags=self._pr.RenderFlags.DEPTH_ONLY)
+            self._inner._pvbench_shadow_box = None
+        return color, self.renderer.render(self.scene, flags=F.DEPTH_ONLY)
+
+    def _shadow_box(self, keys) -> tuple[np.ndarray, float] | None:
+        """Centre (GL camera frame) and radius of a sphere around the posed boxes of ``keys``."""
+        pts = [(scale * self._corners[k]) @ T[:3, :3].T + T[:3, 3] for k, (T, scale) in self._placed.items()
+               if k in set(keys)]
+        if not pts:
+            return None
+        P = np.concatenate(pts) * np.array([1.0, -1.0, -1.0])  # OpenCV -> GL camera axes
+        lo, hi = P.min(axis=0), P.max(axis=0)
+        return 0.5 * (lo + hi), max(0.5 * float(np.linalg.norm(hi - lo)), 1e-3)
 
     def render_depth(self, keys: list[str]) -> np.ndarray:
         """Depth only (H, W) float32 metres of ``keys`` alone."""
@@ -429,8 +541,44 @@ def _at_z1() -> np.ndarray:
     return opencv_to_opengl_pose(T)
 
 
-def _light_pose(direction: np.ndarray) -> np.ndarray:
-    """GL pose of a directional light shining along ``direction`` (OpenCV camera frame)."""
+def _configure_shadow_viewport(self, light, flags) -> None:
+    """Replaces ``Renderer._configure_shadow_mapping_viewport``: the scissor rectangle of the previous
+    forward pass would otherwise confine the shadow map's clear to it."""
+    from OpenGL import GL
+
+    GL.glDisable(GL.GL_SCISSOR_TEST)
+    type(self)._configure_shadow_mapping_viewport(self, light, flags)
+
+
+def _light_cam_matrices(self, scene, light_node, flags):
+    """Replaces ``Renderer._get_light_cam_matrices``: shadow cameras fitted to the shown models.
+
+    pyrender fits them to the bounds of every mesh node, hidden ones included,
+    which here spread over metres; a directional light's orthographic camera
+    then spends its 2048x2048 texels on empty space. Fitted to a sphere around
+    the shown models' boxes (``_pvbench_shadow_box``), a texel is about 0.1-0.5 mm.
+    """
+    from pyrender import DirectionalLight, OrthographicCamera, PerspectiveCamera
+
+    box = self._pvbench_shadow_box
+    if box is None:
+        return type(self)._get_light_cam_matrices(self, scene, light_node, flags)
+    centre, radius = box
+    light = light_node.light
+    pose = scene.get_pose(light_node).copy()
+    if isinstance(light, DirectionalLight):
+        pose[:3, 3] = centre + pose[:3, 2] * 2.0 * radius  # the light shines along its -z
+        camera = OrthographicCamera(xmag=radius, ymag=radius, znear=0.5 * radius, zfar=3.5 * radius)
+    else:
+        dist = float(np.linalg.norm(centre - pose[:3, 3]))
+        camera = PerspectiveCamera(yfov=float(np.clip(2 * light.outerConeAngle + np.pi / 16.0, 0.0, np.pi)),
+                                   aspectRatio=1.0, znear=max(0.01, 0.9 * (dist - radius)),
+                                   zfar=1.1 * (dist + radius) + 0.01)
+    return np.linalg.inv(pose), camera.get_projection_matrix()
+
+
+def _light_pose(direction: np.ndarray, position: np.ndarray | None = None) -> np.ndarray:
+    """GL pose of a light shining along ``direction``, at ``position`` (OpenCV camera frame)."""
     d = np.asarray(direction, dtype=np.float64)
     d = d / np.linalg.norm(d)
     d_gl = d * np.array([1.0, -1.0, -1.0])  # OpenCV -> GL camera axes
@@ -441,4 +589,6 @@ def _light_pose(direction: np.ndarray) -> np.ndarray:
     y = np.cross(z, x)
     M = np.eye(4)
     M[:3, 0], M[:3, 1], M[:3, 2] = x, y, z
+    if position is not None:
+        M[:3, 3] = np.asarray(position, dtype=np.float64) * np.array([1.0, -1.0, -1.0])
     return M

@@ -122,7 +122,7 @@ class ObjectScene:
         self.models = models
         self.cam = config.camera
         self.target_ids = [models.id_of(n) for n in config.objects]
-        self.engine = Engine(self.cam, antialias=config.antialias == "msaa")
+        self.engine = Engine(self.cam, antialias=config.antialias == "msaa", shadows=config.shadows)
         for obj_id in models.infos:
             self.engine.add_mesh(target_key(obj_id), models.mesh(obj_id))
         prim = {}
@@ -237,9 +237,18 @@ class ObjectScene:
         """The colour + depth pass over a background, patches pasted, and the labels measured."""
         eng, cam = self.engine, self.cam
         W, H = cam.width, cam.height
-        eng.set_lights(self._lights(rng), np.full(3, rng.uniform(0.15, 0.5)))
+        if self.cfg.ambient == "environment":
+            bg = self.backgrounds.draw(rng, W, H)
+            mean = bg.reshape(-1, 3).mean(axis=0) + 1.0  # +1: a black background still lights a little
+            eng.set_lights(self._lights(rng, targets), rng.uniform(0.15, 0.5) * mean / mean.mean())
+        else:
+            eng.set_lights(self._lights(rng, targets), np.full(3, rng.uniform(0.15, 0.5)))
+        if self.cfg.metallic is not None or self.cfg.roughness is not None:
+            self._materials(rng, shown)
         color, depth = eng.render(shown)
-        bg = self.backgrounds.draw(rng, W, H)
+        eng.reset_materials()
+        if self.cfg.ambient != "environment":
+            bg = self.backgrounds.draw(rng, W, H)
         rgb = np.where(depth[..., None] > 0, color[..., :3], bg)
         labelling.paste_patches(rgb, patches)
         patch_mask = labelling.patch_mask(patches, (H, W))
@@ -365,15 +374,39 @@ class ObjectScene:
         eng.hide_all()
         return None
 
-    def _lights(self, rng: np.random.Generator) -> list[Light]:
+    def _lights(self, rng: np.random.Generator, targets: list[_Target]) -> list[Light]:
         lo, hi = self.cfg.lights
+        kinds = self.cfg.light_kinds
         out = []
         for _ in range(int(rng.integers(lo, hi + 1))):
+            kind = "directional" if tuple(kinds) == ("directional",) else kinds[int(rng.integers(len(kinds)))]
             d = rng.normal(size=3)
             d[2] = abs(d[2]) + 0.3  # shine into the scene, from the camera's side
+            d /= np.linalg.norm(d)
             colour = np.clip(1.0 - rng.uniform(0, 0.25, 3), 0, 1)
-            out.append(Light(d / np.linalg.norm(d), colour, float(rng.uniform(1.5, 5.0))))
+            intensity = float(rng.uniform(1.5, 5.0))
+            if kind == "directional":
+                out.append(Light(d, colour, intensity))
+                continue
+            # a point or spot light on the camera's side of a target, as bright there as a directional one
+            aim = targets[int(rng.integers(len(targets)))].T[:3, 3]
+            r = float(rng.uniform(0.4, 1.5))
+            position = aim - d * r
+            cone = (0.0, 0.0)
+            if kind == "spot":
+                outer = float(rng.uniform(15.0, 40.0))
+                cone = (outer * float(rng.uniform(0.3, 0.9)), outer)
+                aim = aim + rng.normal(scale=0.02, size=3)
+            out.append(Light(aim - position, colour, intensity * r * r, kind, position, cone))
         return out
+
+    def _materials(self, rng: np.random.Generator, shown: list[str]) -> None:
+        """Each shown node's metallic and roughness drawn from the config's ranges (the rest kept)."""
+        m, r = self.cfg.metallic, self.cfg.roughness
+        for key in sorted(set(shown) - {"patch"}):
+            own_m, own_r = self.engine.material(key)
+            self.engine.set_material(key, float(rng.uniform(*m)) if m is not None else own_m,
+                                     float(rng.uniform(*r)) if r is not None else own_r)
 
     def close(self) -> None:
         self.engine.close()

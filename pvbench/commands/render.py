@@ -80,7 +80,59 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--effects", default="none", metavar="LIST",
                    help="camera effects after the labels: all, none (default) or some of defocus, motion, exposure, "
                         "noise, white-balance, jpeg; each applied to half of the images, strengths drawn per image")
+    p.add_argument("--lights", default="1:3", metavar="N|MIN:MAX",
+                   help=f"lights per image, at most {MAX_LIGHTS} (1:3; object scene)")
+    p.add_argument("--light-kinds", default="directional", metavar="LIST",
+                   help="kinds each light is drawn from: directional (default), point, spot, or all; point and spot "
+                        "lights sit 0.4-1.5 m from a target on the camera's side (object scene)")
+    p.add_argument("--shadows", action="store_true",
+                   help="directional and spot lights cast shadows (shadow maps; point lights cast none)")
+    p.add_argument("--ambient", default="flat", choices=["flat", "environment"],
+                   help="flat: grey ambient light (default); environment: tinted by the background's mean colour")
+    p.add_argument("--materials", default="fixed", metavar="SPEC",
+                   help="fixed: each mesh's own material (default); random: metallic 0:0.5 and roughness 0.05:1 per "
+                        "object and image; or ranges, e.g. metallic=0:0.3,roughness=0.2:1")
     p.add_argument("--no-check", action="store_true", help="skip the dataset check at the end")
+
+
+#: ``--lights`` maximum (pyrender's shader takes four lights of each kind)
+MAX_LIGHTS = 4
+#: ``--materials random``
+RANDOM_MATERIALS = {"metallic": (0.0, 0.5), "roughness": (0.05, 1.0)}
+
+
+def parse_materials(text: str) -> dict[str, tuple[float, float] | None]:
+    """``--materials`` as ``{"metallic": range or None, "roughness": range or None}``."""
+    out: dict[str, tuple[float, float] | None] = {"metallic": None, "roughness": None}
+    text = str(text).strip()
+    if text == "fixed":
+        return out
+    if text == "random":
+        return {**out, **RANDOM_MATERIALS}
+    for item in text.split(","):
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or key not in out:
+            raise PvbenchError(f"--materials '{text}': expected fixed, random, or metallic=MIN:MAX and/or "
+                               f"roughness=MIN:MAX (comma-separated), got '{item}'")
+        lo, hi = _range(value, f"materials {key}")
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise PvbenchError(f"--materials {key}={value}: expected a range within [0, 1]")
+        out[key] = (lo, hi)
+    return out
+
+
+def parse_light_kinds(text: str) -> tuple[str, ...]:
+    """``--light-kinds`` as a tuple of :data:`~pvbench.render.engine.LIGHT_KINDS` (in their order)."""
+    from pvbench.render.engine import LIGHT_KINDS
+
+    names = [n.strip() for n in str(text).split(",") if n.strip()]
+    if names == ["all"]:
+        return LIGHT_KINDS
+    bad = [n for n in names if n not in LIGHT_KINDS]
+    if bad or not names:
+        raise PvbenchError(f"--light-kinds '{text}': expected all or some of {', '.join(LIGHT_KINDS)}")
+    return tuple(k for k in LIGHT_KINDS if k in names)
 
 
 def _range(text: str, name: str, cast=float) -> tuple:
@@ -128,6 +180,20 @@ def build_config(args: argparse.Namespace):
                            "--distractor-count N or MIN:MAX")
     if n_dis[1] > 0 and args.scene != "object":
         raise PvbenchError("--distractor-count applies to the object scene; the robot scene has its environment's props")
+    n_lights = _range(args.lights, "lights", int)
+    if n_lights[0] < 0 or n_lights[1] > MAX_LIGHTS:
+        raise PvbenchError(f"--lights '{args.lights}': expected counts in 0..{MAX_LIGHTS}")
+    light_kinds = parse_light_kinds(args.light_kinds)
+    materials = parse_materials(args.materials)
+    lighting = {"lights": n_lights, "light_kinds": light_kinds, "shadows": bool(args.shadows),
+                "ambient": args.ambient, **materials}
+    if args.scene != "object":
+        changed = [flag for flag, on in (("--lights", n_lights != (1, 3)), ("--light-kinds", light_kinds != ("directional",)),
+                                         ("--shadows", args.shadows), ("--ambient", args.ambient != "flat"),
+                                         ("--materials", any(v is not None for v in materials.values()))) if on]
+        if changed:
+            raise PvbenchError(f"{', '.join(changed)}: the object scene's lighting and materials; the robot scene "
+                               "lights its environment itself")
     n_occ = _range(args.occluders_per_target, "occluders-per-target", int)
     if n_occ[0] < 1:
         raise PvbenchError("--occluders-per-target: at least 1")
@@ -150,6 +216,7 @@ def build_config(args: argparse.Namespace):
         effects=parse_effects(args.effects),
         distractors=n_dis,
         distractor_dir=str(args.distractors.resolve()) if args.distractors else None,
+        **lighting,
         **inplane,
     )
 

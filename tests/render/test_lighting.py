@@ -1,0 +1,160 @@
+"""Lights, shadows, ambient and materials of the object scene (`--lights`, `--light-kinds`, `--shadows`,
+`--ambient`, `--materials`): they change the colour, never the labels."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from pvbench.cli import main
+from pvbench.dataset import BopDataset
+from pvbench.geometry.camera import LINEMOD_CAMERA
+from pvbench.geometry.transforms import make_transform
+from helpers import tree_digest
+
+BASE = ["render", "--objects", "duck", "--size", "320x240", "--distance", "0.35:0.6", "--split", "train",
+        "--occlusion", "0.3", "--count", "4", "--seed", "5", "--no-check"]
+
+
+@pytest.fixture(scope="module")
+def engine(models):
+    from pvbench.render.engine import Engine
+
+    eng = Engine(LINEMOD_CAMERA, antialias=True, shadows=True)
+    for obj_id in models.infos:
+        eng.add_mesh(f"obj-{obj_id}", models.mesh(obj_id))
+    yield eng
+    eng.close()
+
+
+def _occluded_pair(engine, light):
+    """The duck at 0.7 m with the cat 0.2 m in front of it and to the side, lit by ``light`` alone."""
+    R = np.eye(3)
+    engine.place("obj-9", make_transform(R, [0.0, 0.0, 0.7]))
+    engine.place("obj-6", make_transform(R, [-0.06, 0.0, 0.5]))
+    engine.set_lights([light], np.full(3, 0.2))
+    return ["obj-9", "obj-6"]
+
+
+def _directional():
+    from pvbench.render.engine import Light
+
+    d = np.array([0.35, 0.0, 1.0])
+    return Light(d / np.linalg.norm(d), np.ones(3), 4.0)
+
+
+def test_a_shadow_darkens_the_target_and_nothing_brightens(engine):
+    keys = _occluded_pair(engine, _directional())
+    lit, depth = engine.render(keys)
+    engine.shadows = False
+    try:
+        plain, plain_depth = engine.render(keys)
+    finally:
+        engine.shadows = True
+    assert np.array_equal(depth, plain_depth)
+    diff = lit[..., :3].astype(int) - plain[..., :3].astype(int)
+    assert diff.max() <= 1  # a shadow only takes light away
+    darker = (diff.min(axis=2) < -10).sum()
+    assert darker > 100, darker  # the cat's shadow on the duck, and self-shadows
+
+
+def test_the_shadow_camera_ignores_hidden_models(engine):
+    """pyrender fits shadow cameras to every mesh node; here only the shown ones count, so a hidden model
+    placed far away changes nothing."""
+    keys = _occluded_pair(engine, _directional())
+    engine.place("obj-1", make_transform(np.eye(3), [0.05, 0.0, 0.9]))
+    near, _ = engine.render(keys)
+    engine.place("obj-1", make_transform(np.eye(3), [4.0, 3.0, 9.0]))
+    far, _ = engine.render(keys)
+    assert np.array_equal(near, far)
+
+
+def test_shadow_maps_are_cleared_whole(engine):
+    """The forward pass leaves a scissor rectangle on; the shadow pass must not clear its map inside it only."""
+    from OpenGL import GL
+
+    keys = _occluded_pair(engine, _directional())
+    engine.render(keys)
+    assert GL.glIsEnabled(GL.GL_SCISSOR_TEST)  # what the previous pass left
+    renderer = engine._inner
+    light = next(iter(engine.scene.light_nodes)).light
+    renderer._configure_shadow_mapping_viewport(light, 0)
+    assert not GL.glIsEnabled(GL.GL_SCISSOR_TEST)
+
+
+def test_point_and_spot_lights_light_what_they_face(engine):
+    from pvbench.errors import PvbenchError
+    from pvbench.render.engine import Light
+
+    keys = _occluded_pair(engine, _directional())
+    target = np.array([0.0, 0.0, 0.7])
+    for kind in ("point", "spot"):
+        position = np.array([0.0, -0.3, 0.2])
+        light = Light(target - position, np.ones(3), 3.0 * 0.6 ** 2, kind, position, (10.0, 25.0))
+        engine.set_lights([light], np.zeros(3))
+        colour, depth = engine.render(keys)
+        assert colour[depth > 0][:, :3].mean() > 20, kind
+        engine.set_lights([], np.zeros(3))
+        dark, _ = engine.render(keys)
+        assert dark[..., :3].max() == 0  # no light, no ambient: black
+    with pytest.raises(PvbenchError, match="at most 4"):
+        engine.set_lights([_directional()] * 5, np.zeros(3))
+    with pytest.raises(PvbenchError, match="unknown laser"):
+        engine.set_lights([Light(np.ones(3), np.ones(3), 1.0, "laser")], np.zeros(3))
+
+
+def test_materials_change_the_shading_and_are_restored(engine):
+    keys = _occluded_pair(engine, _directional())
+    own = engine.material("obj-9")
+    before, _ = engine.render(keys)
+    engine.set_material("obj-9", 0.9, 0.1)
+    shiny, _ = engine.render(keys)
+    engine.reset_materials()
+    assert engine.material("obj-9") == own
+    after, _ = engine.render(keys)
+    assert not np.array_equal(before, shiny) and np.array_equal(before, after)
+
+
+@pytest.mark.slow
+def test_randomised_lighting_keeps_the_labels_and_the_bytes(tmp_path):
+    """Shadows change only the colour (the same draws, the same labels); every option together renders the
+    same bytes with 1 and 2 workers and passes `pvbench check`."""
+    clean, shadowed = tmp_path / "clean", tmp_path / "shadowed"
+    assert main([*BASE, "--lights", "1:2", "--out", str(clean)]) == 0
+    assert main([*BASE, "--lights", "1:2", "--shadows", "--out", str(shadowed)]) == 0
+    a, b = BopDataset(clean, "train"), BopDataset(shadowed, "train")
+    changed = 0
+    for la, lb in zip(a.labels, b.labels):
+        sa, sb = a.load(la), b.load(lb)
+        assert np.array_equal(sa.masks[0], sb.masks[0]) and np.array_equal(sa.masks_visib[0], sb.masks_visib[0])
+        assert np.array_equal(sa.depth, sb.depth)
+        np.testing.assert_array_equal(la.targets[0].T_m2c, lb.targets[0].T_m2c)
+        changed += not np.array_equal(sa.rgb, sb.rgb)
+    assert changed >= 2
+
+    every = [*BASE[:-1], "--lights", "2:4", "--light-kinds", "all", "--shadows", "--ambient", "environment",
+             "--materials", "random"]
+    assert main([*every, "--out", str(tmp_path / "one")]) == 0
+    assert main([*every, "--out", str(tmp_path / "two"), "--workers", "2"]) == 0
+    assert tree_digest(tmp_path / "one") == tree_digest(tmp_path / "two")
+    config = json.loads((tmp_path / "one" / "pvbench_manifest.json").read_text())["config"]
+    assert config["light_kinds"] == ["directional", "point", "spot"] and config["shadows"] is True
+    assert config["ambient"] == "environment" and config["metallic"] == [0.0, 0.5]
+    # at their defaults the new settings are not part of a dataset's identity: old datasets keep their hash
+    assert not {"light_kinds", "shadows", "ambient", "metallic", "roughness"} & set(
+        json.loads((clean / "pvbench_manifest.json").read_text())["config"])
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--lights", "5"], "--lights '5': expected counts in 0..4"),
+    (["--light-kinds", "laser"], "--light-kinds 'laser': expected all or some of directional, point, spot"),
+    (["--materials", "metallic=0:2"], "--materials metallic=0:2: expected a range within [0, 1]"),
+    (["--materials", "shiny"], "--materials 'shiny': expected fixed, random, or metallic=MIN:MAX"),
+    (["--shadows", "--scene", "robot"], "--shadows: the object scene's lighting"),
+])
+def test_lighting_input_errors(tmp_path, capsys, flags, message):
+    assert main([*BASE, *flags, "--out", str(tmp_path / "x")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
