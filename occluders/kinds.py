@@ -139,15 +139,10 @@ def make_patch(rng: np.random.Generator, ctx: OccluderContext, width: int, heigh
 _POOL_SEED = 20240611
 
 
-def primitive_meshes(patterns: int = 2) -> list[tuple[str, Mesh]]:
-    """The primitive pool: each shape in ``patterns`` vertex-colour textures.
-
-    Meshes are about 1 m across (the renderer scales them); deterministic.
-    """
+def _shapes() -> dict:
     import trimesh
 
-    rng = np.random.default_rng(_POOL_SEED)
-    shapes = {
+    return {
         "box": lambda: trimesh.creation.box(extents=(0.8, 0.5, 0.35)).subdivide().subdivide().subdivide(),
         "sphere": lambda: trimesh.creation.icosphere(subdivisions=3, radius=0.45),
         "cylinder": lambda: trimesh.creation.cylinder(radius=0.25, height=0.85, sections=32).subdivide(),
@@ -155,8 +150,48 @@ def primitive_meshes(patterns: int = 2) -> list[tuple[str, Mesh]]:
         "cone": lambda: trimesh.creation.cone(radius=0.35, height=0.8, sections=32).subdivide(),
         "torus": lambda: trimesh.creation.torus(major_radius=0.35, minor_radius=0.12, major_sections=32, minor_sections=16),
     }
+
+
+def box_uv(vertices: np.ndarray, faces: np.ndarray, repeats: float = 1.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Texture coordinates by box projection: ``(vertices (3F, 3), faces (F, 3), uv (3F, 2))``.
+
+    Each face gets its own three vertices, mapped by the two coordinates
+    across its normal's largest component (``repeats`` texture widths per
+    model unit), so a texture wraps a primitive without stretching much.
+    """
+    tri = vertices[faces]  # (F, 3, 3)
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    axis = np.abs(normal).argmax(axis=1)
+    others = np.array([[1, 2], [0, 2], [0, 1]])[axis]  # (F, 2)
+    uv = np.take_along_axis(tri, np.repeat(others[:, None, :], 3, axis=1), axis=2) * repeats
+    n = len(faces)
+    return tri.reshape(-1, 3), np.arange(3 * n).reshape(n, 3), uv.reshape(-1, 2)
+
+
+def textured_primitive_meshes() -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray, float]]:
+    """The primitive shapes with texture coordinates (:func:`box_uv`): ``(key, vertices, faces, uv, diameter)``.
+
+    The surface comes from a texture set per use (``--textures``), so each shape is here once.
+    """
+    from pvbench.geometry.bbox import diameter
+
     out = []
-    for name, build in shapes.items():
+    for name, build in _shapes().items():
+        tm = build()
+        V = np.asarray(tm.vertices, dtype=np.float64)
+        verts, faces, uv = box_uv(V, np.asarray(tm.faces))
+        out.append((f"tprim-{name}", verts, faces, uv, float(diameter(V))))
+    return out
+
+
+def primitive_meshes(patterns: int = 2) -> list[tuple[str, Mesh]]:
+    """The primitive pool: each shape in ``patterns`` vertex-colour textures.
+
+    Meshes are about 1 m across (the renderer scales them); deterministic.
+    """
+    rng = np.random.default_rng(_POOL_SEED)
+    out = []
+    for name, build in _shapes().items():
         tm = build()
         V = np.asarray(tm.vertices, dtype=np.float64)
         for p in range(patterns):

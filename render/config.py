@@ -62,6 +62,12 @@ class RenderConfig:
         ambient: ``"flat"`` (grey, 0.15-0.5) or ``"environment"``: the same
             strength in the mean colour of the image's background, as an
             environment map's diffuse light would tint the objects (object scene).
+        textures: ``"procedural"`` (wood, stone, fabric and tiles,
+            :mod:`pvbench.render.textures`), a folder of the user's texture
+            sets, or None: the primitives' and patches' surfaces. With a set,
+            each primitive (occluder or distractor) gets a random texture of it
+            per use, and each patch a crop of one; None keeps the vertex-colour
+            patterns (object scene).
         metallic, roughness: (min, max) of each object's material factors,
             drawn per object and image; None keeps every mesh's own (the
             objects' 0.2 / 0.8, the primitives' 0 / 0.8; object scene).
@@ -108,6 +114,7 @@ class RenderConfig:
     shadows: bool = False
     ambient: str = "flat"
     metallic: tuple[float, float] | None = None
+    textures: str | None = None
     roughness: tuple[float, float] | None = None
     backgrounds: str | None = None
     depth_scale: float = 0.1
@@ -144,7 +151,8 @@ class RenderConfig:
             del d["light_kinds"]
         else:
             d["light_kinds"] = list(self.light_kinds)
-        for k, default in (("shadows", False), ("ambient", "flat"), ("metallic", None), ("roughness", None)):
+        for k, default in (("shadows", False), ("ambient", "flat"), ("metallic", None), ("roughness", None),
+                           ("textures", None)):
             if d[k] == default:
                 del d[k]
             elif isinstance(d[k], tuple):

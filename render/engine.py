@@ -130,6 +130,8 @@ class Engine:
         self._default_material: dict[str, list[tuple[float, float]]] = {}
         self._nodes: dict[str, object] = {}
         self._materials: dict[str, object] = {}
+        self._textured: set[str] = set()
+        self._texture_cache: dict[int, tuple] = {}  # id(TextureSet) -> (the set, pyrender textures)
         self._corners: dict[str, np.ndarray] = {}  # (8, 3) model-frame bounding box, metres
         self._placed: dict[str, tuple[np.ndarray, float]] = {}  # key -> (T_m2c, scale)
         #: Confine passes to the shown models' screen box (see the module notes).
@@ -205,6 +207,43 @@ class Engine:
         self._nodes[key] = self.scene.add(pm, pose=np.eye(4))
         self._corners[key] = bbox_corners(mesh.vertices)
 
+    def add_textured_mesh(self, key: str, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray) -> None:
+        """Register a mesh with texture coordinates ``uv`` (N, 2) under ``key``, hidden.
+
+        Its surface is a texture set given per image (:meth:`set_texture`),
+        its base colour tinted by :meth:`set_tint`.
+        """
+        import trimesh
+
+        pr = self._pr
+        tm = trimesh.Trimesh(vertices, faces, visual=trimesh.visual.TextureVisuals(uv=uv), process=False)
+        material = pr.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], metallicFactor=0.0,
+                                                roughnessFactor=1.0)
+        pm = pr.Mesh.from_trimesh(tm, material=material, smooth=False)
+        pm.is_visible = False
+        self._materials[key] = pm.primitives[0].material  # from_trimesh copies the material
+        self._nodes[key] = self.scene.add(pm, pose=np.eye(4))
+        self._corners[key] = bbox_corners(np.asarray(vertices, dtype=np.float64))
+        self._textured.add(key)
+
+    def set_texture(self, key: str, texture) -> None:
+        """Give node ``key`` (registered by :meth:`add_textured_mesh`) a
+        :class:`~pvbench.render.textures.TextureSet`'s maps."""
+        if key not in self._textured:
+            raise PvbenchError(f"{key}: not a textured mesh")
+        pr = self._pr
+        cached = self._texture_cache.get(id(texture))
+        if cached is None:
+            rough = np.zeros((*texture.roughness.shape, 3), np.uint8)
+            rough[..., 0] = texture.roughness  # pyrender reads roughness from red, metallic from green
+            rough[..., 1] = 255
+            cached = (texture, pr.Texture(source=texture.base, source_channels="RGB"),
+                      pr.Texture(source=rough, source_channels="RGB"),
+                      pr.Texture(source=texture.normal, source_channels="RGB"))
+            self._texture_cache[id(texture)] = cached
+        mat = self._materials[key]
+        mat.baseColorTexture, mat.metallicRoughnessTexture, mat.normalTexture = cached[1:]
+
     def has(self, key: str) -> bool:
         return key in self._nodes
 
@@ -279,7 +318,10 @@ class Engine:
                 inner, outer = (np.radians(float(a)) for a in L.cone_deg)
                 if not 0.0 <= inner < outer <= np.pi / 2:
                     raise PvbenchError(f"spot light cone {L.cone_deg}: expected 0 <= inner < outer <= 90 degrees")
-                node.light.innerConeAngle, node.light.outerConeAngle = inner, outer
+                # pyrender checks each against the other's current value: inner to 0 first
+                node.light.innerConeAngle = 0.0
+                node.light.outerConeAngle = outer
+                node.light.innerConeAngle = inner
             self.scene.add_node(node)
             self._in_scene.append(node)
             self.scene.set_pose(node, _light_pose(L.direction, L.position if L.kind != "directional" else None))

@@ -33,6 +33,7 @@ Occlusion control and labelling are shared with the robot scene
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -44,7 +45,14 @@ from pvbench.errors import PvbenchError
 from pvbench.geometry.bbox import bbox_corners
 from pvbench.geometry.rotations import random_view_rotation
 from pvbench.geometry.transforms import make_transform
-from pvbench.occluders.kinds import OCCLUDER_KINDS, Occluder3D, OccluderContext, Patch, primitive_meshes
+from pvbench.occluders.kinds import (
+    OCCLUDER_KINDS,
+    Occluder3D,
+    OccluderContext,
+    Patch,
+    primitive_meshes,
+    textured_primitive_meshes,
+)
 from pvbench.occluders.placement import choose_shift, paste_region
 from pvbench.render import labelling
 from pvbench.render import occlusion_control as oc
@@ -54,6 +62,7 @@ from pvbench.render.backgrounds import make_backgrounds, texture
 from pvbench.render.config import RenderConfig, image_seed
 from pvbench.render.effects import apply_effects
 from pvbench.render.engine import Engine, Light
+from pvbench.render.textures import patch_texture, texture_bank
 
 DEPTH_EQ = 1e-4  # metres: "same surface" when comparing depths
 #: An occluder moved to its chosen place is re-rendered (not predicted from the
@@ -125,10 +134,17 @@ class ObjectScene:
         self.engine = Engine(self.cam, antialias=config.antialias == "msaa", shadows=config.shadows)
         for obj_id in models.infos:
             self.engine.add_mesh(target_key(obj_id), models.mesh(obj_id))
+        #: the texture sets of ``config.textures`` (empty: the primitives' vertex-colour patterns)
+        self.textures = texture_bank(config.textures)
         prim = {}
-        for key, mesh in primitive_meshes():
-            self.engine.add_mesh(key, mesh, color_factor=True)
-            prim[key] = mesh.diameter
+        if self.textures:
+            for key, verts, faces, uv, diameter in textured_primitive_meshes():
+                self.engine.add_textured_mesh(key, verts, faces, uv)
+                prim[key] = diameter
+        else:
+            for key, mesh in primitive_meshes():
+                self.engine.add_mesh(key, mesh, color_factor=True)
+                prim[key] = mesh.diameter
         self.primitive_keys = prim
         #: a user's distractor meshes (``RenderConfig.distractor_dir``): key -> diameter
         self.distractor_keys = {}
@@ -203,6 +219,7 @@ class ObjectScene:
             scale = rng.uniform(0.5, 1.5) * d_target / diameter if rescale else 1.0
             if key in self.engine_tints:
                 eng.set_tint(key, [*rng.uniform(0.15, 0.9, 3), 1.0])
+            self._dress(rng, key)
             for _ in range(DISTRACTOR_TRIES):
                 z = rng.uniform(0.8 * z_lo, 1.6 * z_hi)
                 u, v = rng.uniform(0, cam.width), rng.uniform(0, cam.height)
@@ -299,7 +316,12 @@ class ObjectScene:
             if i not in self.target_ids and target_key(i) not in used
         }
         prims = {k: d for k, d in self.primitive_keys.items() if k not in used}
-        return OccluderContext(objs, prims, texture)
+        return OccluderContext(objs, prims, partial(patch_texture, self.textures) if self.textures else texture)
+
+    def _dress(self, rng: np.random.Generator, key: str) -> None:
+        """A random texture set of ``config.textures`` on a primitive (nothing for other nodes, or without sets)."""
+        if self.textures and key in self.primitive_keys:
+            self.engine.set_texture(key, self.textures[int(rng.integers(len(self.textures)))])
 
     def _place_occluder(self, rng, t: _Target, need: int, others: np.ndarray, used: set[str], patches: list):
         """Hide ``need`` more pixels of target ``t``; returns the node key, "patch", or None."""
@@ -341,6 +363,7 @@ class ObjectScene:
         centre = np.array([(cu - cam.cx) * z_o / cam.fx, (cv - cam.cy) * z_o / cam.fy, z_o])
         if occ.tint is not None:
             eng.set_tint(occ.key, occ.tint)
+        self._dress(rng, occ.key)
         T = make_transform(occ.R, centre)
         for _ in range(2):  # place, then re-measure once with the true silhouette
             eng.place(occ.key, T, scale)

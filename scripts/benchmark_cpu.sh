@@ -13,6 +13,9 @@
 #   PARTS=duck:1,duck:2,cat:0 bash scripts/benchmark_cpu.sh
 #   PROFILE=tiny TRAIN_COUNT=24 TEST_COUNT=4 VC_STEPS=20 PVBENCH_WORKSPACE=/tmp/b bash scripts/benchmark_cpu.sh
 #                                                       # a smoke run of the script (minutes)
+#   VARIANTS=cos-pvnet PARTS=duck:0,duck:1 bash scripts/benchmark_cpu.sh
+#                                                       # (re)train and re-score only these models; the
+#                                                       # other rows of the results, the oracle's too, are kept
 #
 # Parts are object:seed; the default is the seeds 0, 1, 2 of duck and seed 0 of cat.
 # A finished model is skipped and an interrupted one resumed (--resume), so
@@ -28,6 +31,12 @@ TRAIN_COUNT=${TRAIN_COUNT:-1600}
 TEST_COUNT=${TEST_COUNT:-60}
 VC_STEPS=${VC_STEPS:-1500}
 PROFILE=${PROFILE:-cpu}   # tiny: a smoke run of the script itself
+ALL_VARIANTS="pvnet,pvnet-vc,pvnet+vc-head,cos-pvnet"
+VARIANTS=${VARIANTS:-$ALL_VARIANTS}
+for v in ${VARIANTS//,/ }; do
+  case ",$ALL_VARIANTS," in *",$v,"*) ;; *) echo "VARIANTS: unknown model '$v'; expected some of $ALL_VARIANTS" >&2; exit 2;; esac
+done
+wanted() { case ",$VARIANTS," in *",$1,"*) return 0;; *) return 1;; esac; }
 # the headline figures (pvbench tables --headline): docs/results.csv for the real run
 if [ "$PROFILE" = cpu ]; then HEADLINE=${HEADLINE:-docs/results.csv}; else HEADLINE=${HEADLINE:-$PVBENCH_WORKSPACE/results/headline-copy.csv}; fi
 MODELS="$PVBENCH_WORKSPACE/models"
@@ -49,19 +58,31 @@ for part in ${PARTS//,/ }; do
   log "$obj seed $seed: training set ($TRAIN_COUNT images, occlusion 0:0.6, every occluder kind; kept when complete)"
   "$PV" render --objects "$obj" --occlusion 0:0.6 --split train --count "$TRAIN_COUNT" --out "$data" --workers 2 --no-check
   common=(--objects "$obj" --data "$data" --seed "$seed")
-  log "$obj seed $seed: pvnet"
-  train "$MODELS/pvnet-$obj-$PROFILE$sfx" --variant pvnet "${common[@]}"
-  log "$obj seed $seed: pvnet-vc (last layer of that pvnet, $VC_STEPS steps)"
-  train "$MODELS/pvnet-vc-$obj-$PROFILE$sfx" --variant pvnet-vc "${common[@]}" --strategy vc-head \
-    --init-from "$MODELS/pvnet-$obj-$PROFILE$sfx" --steps "$VC_STEPS"
-  log "$obj seed $seed: pvnet+vc-head (the control: the same last-layer steps for pvnet)"
-  train "$MODELS/pvnet+vc-head-$obj-$PROFILE$sfx" --variant pvnet "${common[@]}" --strategy vc-head \
-    --init-from "$MODELS/pvnet-$obj-$PROFILE$sfx" --steps "$VC_STEPS"
-  log "$obj seed $seed: cos-pvnet"
-  train "$MODELS/cos-pvnet-$obj-$PROFILE$sfx" --variant cos-pvnet "${common[@]}"
-  log "$obj seed $seed: evaluate its models on every protocol ($TEST_COUNT images each; other rows kept)"
-  names="pvnet-$obj-$PROFILE$sfx,pvnet-vc-$obj-$PROFILE$sfx,pvnet+vc-head-$obj-$PROFILE$sfx,cos-pvnet-$obj-$PROFILE$sfx"
-  "$PV" evaluate --objects "$obj" --models "$names" --count "$TEST_COUNT" --rerender
+  # the last-layer models start from pvnet: it is trained (or found finished) whenever one of them is wanted
+  if wanted pvnet || wanted pvnet-vc || wanted pvnet+vc-head; then
+    log "$obj seed $seed: pvnet"
+    train "$MODELS/pvnet-$obj-$PROFILE$sfx" --variant pvnet "${common[@]}"
+  fi
+  if wanted pvnet-vc; then
+    log "$obj seed $seed: pvnet-vc (last layer of that pvnet, $VC_STEPS steps)"
+    train "$MODELS/pvnet-vc-$obj-$PROFILE$sfx" --variant pvnet-vc "${common[@]}" --strategy vc-head \
+      --init-from "$MODELS/pvnet-$obj-$PROFILE$sfx" --steps "$VC_STEPS"
+  fi
+  if wanted pvnet+vc-head; then
+    log "$obj seed $seed: pvnet+vc-head (the control: the same last-layer steps for pvnet)"
+    train "$MODELS/pvnet+vc-head-$obj-$PROFILE$sfx" --variant pvnet "${common[@]}" --strategy vc-head \
+      --init-from "$MODELS/pvnet-$obj-$PROFILE$sfx" --steps "$VC_STEPS"
+  fi
+  if wanted cos-pvnet; then
+    log "$obj seed $seed: cos-pvnet"
+    train "$MODELS/cos-pvnet-$obj-$PROFILE$sfx" --variant cos-pvnet "${common[@]}"
+  fi
+  log "$obj seed $seed: evaluate $VARIANTS on every protocol ($TEST_COUNT images each; other rows kept)"
+  names=""
+  for v in ${VARIANTS//,/ }; do names="$names${names:+,}$v-$obj-$PROFILE$sfx"; done
+  oracle=()
+  [ "$VARIANTS" != "$ALL_VARIANTS" ] && oracle=(--no-oracle)  # a partial re-score keeps the oracle's rows
+  "$PV" evaluate --objects "$obj" --models "$names" --count "$TEST_COUNT" --rerender "${oracle[@]}"
   "$PV" tables --quiet --headline "$HEADLINE"
   log "$part done"
 done

@@ -20,13 +20,13 @@ VENV = Path(sys.executable).parents[1]  # the environment the tests run in
 METHODS = {"oracle", "pvnet", "pvnet-vc", "pvnet-vc/plain", "pvnet+vc-head", "cos-pvnet", "cos-pvnet/plain"}
 
 
-def _run(ws: Path) -> str:
+def _run(ws: Path, rc: int = 0, **extra: str) -> str:
     env = dict(os.environ, PROFILE="tiny", TRAIN_COUNT="16", TEST_COUNT="2", VC_STEPS="10", PARTS="duck:0",
-               PVBENCH_WORKSPACE=str(ws), VENV=str(VENV))
+               PVBENCH_WORKSPACE=str(ws), VENV=str(VENV), **extra)
     proc = subprocess.run(["bash", str(ROOT / "scripts" / "benchmark_cpu.sh")], capture_output=True, text=True,
                           env=env, timeout=1200)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    return proc.stdout
+    assert proc.returncode == rc, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc.stdout + proc.stderr
 
 
 def _digests(folder: Path) -> dict[str, str]:
@@ -55,3 +55,17 @@ def test_benchmark_script_runs_every_model_and_protocol_and_resumes(tmp_path: Pa
     cols = ["protocol", "method", "im_id", "add_pass", "proj_pass"]
     assert again[cols].sort_values(cols).reset_index(drop=True).equals(df[cols].sort_values(cols).reset_index(drop=True))
     assert "duck:0 done" in out
+
+    # VARIANTS: one model retrained and re-scored, every other model and row (the oracle's too) kept
+    import shutil
+
+    shutil.rmtree(models / "cos-pvnet-duck-tiny")
+    _run(ws, VARIANTS="cos-pvnet")
+    redone = _digests(models)
+    assert set(redone) == set(first)
+    assert {k: v for k, v in redone.items() if k != "cos-pvnet-duck-tiny"} == {
+        k: v for k, v in first.items() if k != "cos-pvnet-duck-tiny"}
+    partial = pd.read_csv(ws / "results" / "results.csv")
+    assert len(partial) == len(df) and set(partial["method"]) == METHODS
+    assert "VARIANTS: unknown model 'pvnet-x'" in _run(ws, rc=2, VARIANTS="pvnet-x")
+

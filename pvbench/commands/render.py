@@ -92,6 +92,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--materials", default="fixed", metavar="SPEC",
                    help="fixed: each mesh's own material (default); random: metallic 0:0.5 and roughness 0.05:1 per "
                         "object and image; or ranges, e.g. metallic=0:0.3,roughness=0.2:1")
+    p.add_argument("--textures", metavar="procedural|DIR",
+                   help="surfaces of the primitives and patches: procedural (wood, stone, fabric, tiles with "
+                        "roughness and normal maps) or a folder of your own texture sets (default: vertex-colour "
+                        "patterns)")
     p.add_argument("--no-check", action="store_true", help="skip the dataset check at the end")
 
 
@@ -185,12 +189,16 @@ def build_config(args: argparse.Namespace):
         raise PvbenchError(f"--lights '{args.lights}': expected counts in 0..{MAX_LIGHTS}")
     light_kinds = parse_light_kinds(args.light_kinds)
     materials = parse_materials(args.materials)
+    textures = args.textures
+    if textures is not None and textures != "procedural":
+        textures = str(Path(textures).resolve())
     lighting = {"lights": n_lights, "light_kinds": light_kinds, "shadows": bool(args.shadows),
-                "ambient": args.ambient, **materials}
+                "ambient": args.ambient, "textures": textures, **materials}
     if args.scene != "object":
         changed = [flag for flag, on in (("--lights", n_lights != (1, 3)), ("--light-kinds", light_kinds != ("directional",)),
                                          ("--shadows", args.shadows), ("--ambient", args.ambient != "flat"),
-                                         ("--materials", any(v is not None for v in materials.values()))) if on]
+                                         ("--materials", any(v is not None for v in materials.values())),
+                                         ("--textures", textures is not None)) if on]
         if changed:
             raise PvbenchError(f"{', '.join(changed)}: the object scene's lighting and materials; the robot scene "
                                "lights its environment itself")
@@ -231,6 +239,10 @@ def run(args: argparse.Namespace) -> int:
     cfg = build_config(args)
     if args.backgrounds:
         make_backgrounds(args.backgrounds)  # a folder without images fails here, before anything is written
+    if cfg.textures not in (None, "procedural"):
+        from pvbench.render.textures import load_texture_folder
+
+        load_texture_folder(cfg.textures)  # a folder without a material fails here, before anything is written
     if args.distractors:
         from pvbench.render.object_scene import load_distractors
 
