@@ -17,6 +17,12 @@ running (its start-up is reported apart); the Ray workers' process start and
 scene building are timed, as the local workers' are. The overhead is
 ``1 - ray / local`` images per second, end to end and steady.
 
+``--layout tabletop`` and ``--randomise`` (every randomisation of the
+object scene on: point, spot and directional lights with shadows, the
+environment ambient, random materials, procedural textures, camera effects,
+distractors) time that set-up and, at each worker count right after it, the
+plain floating scene, and report the ratio.
+
 ``--scene robot`` times the MuJoCo robot scene instead, in every environment
 of ``--env`` (land, surface, underwater), with the same target, occluders and
 workers; its memory run (unless ``--skip-memory``) uses the first environment
@@ -63,23 +69,40 @@ class RenderBenchOptions:
     env: tuple[str, ...] = ("land", "surface", "underwater")
     executor: str = "local"
     repeats: int = 3
+    layout: str = "floating"
+    randomise: bool = False
 
 
-def bench_config(scene: str = "object", env: str = "land", antialias: str = "msaa"):
+#: ``--randomise``: every randomisation of the object scene on (what ``pvbench render`` would get from
+#: ``--lights 1:4 --light-kinds all --shadows --ambient environment --materials random --textures procedural
+#: --effects all --distractor-count 3:6``)
+RANDOMISED = {"lights": (1, 4), "light_kinds": ("directional", "point", "spot"), "shadows": True,
+              "ambient": "environment", "metallic": (0.0, 0.5), "roughness": (0.05, 1.0), "textures": "procedural",
+              "effects": ("defocus", "motion", "exposure", "noise", "white-balance", "jpeg"), "distractors": (3, 6)}
+
+
+def bench_config(scene: str = "object", env: str = "land", antialias: str = "msaa", layout: str = "floating",
+                 randomise: bool = False):
     from pvbench.occluders.occlusion import OcclusionSpec
     from pvbench.render.config import RenderConfig
 
+    extra = dict(RANDOMISED) if randomise else {}
+    if layout == "tabletop":
+        extra.setdefault("distractors", (3, 6))
+        extra["occluder_kinds"] = ("objects", "primitives")
     return RenderConfig(objects=("duck",), occlusion=OcclusionSpec(0.4, 0.4), occluders_per_target=(2, 2),
-                        scene=scene, env=env, antialias=antialias)
+                        scene=scene, env=env, antialias=antialias, layout=layout, **extra)
 
 
 def throughput(count: int, workers: int, backend: str, scene: str = "object", env: str = "land",
-               antialias: str = "msaa", executor: str = "local", ray_files: str = "driver") -> dict:
+               antialias: str = "msaa", executor: str = "local", ray_files: str = "driver",
+               layout: str = "floating", randomise: bool = False) -> dict:
     from pvbench.render.generate import RenderJob, run
 
     stamps: list[float] = []
     with tempfile.TemporaryDirectory(prefix="pvbench-bench-") as tmp:
-        job = RenderJob(bench_config(scene, env, antialias), Path(tmp) / "ds", {"train": count}, workers, backend, progress=False,
+        cfg = bench_config(scene, env, antialias, layout, randomise)
+        job = RenderJob(cfg, Path(tmp) / "ds", {"train": count}, workers, backend, progress=False,
                         on_image=lambda: stamps.append(time.perf_counter()), executor=executor, ray_files=ray_files)
         t0 = time.perf_counter()
         run(job)
@@ -191,10 +214,27 @@ def run(args: RenderBenchOptions) -> int:
               "throughput": [], "memory": []}
     print(f"renderer: {info['backend']} ({info['gl_renderer']}), {os.cpu_count()} CPUs, antialias {args.antialias}")
     print(f"{'workers':>7} {'images':>6} {'seconds':>8} {'img/s':>7} {'steady img/s':>13} {'KB/img':>7}")
+    variants = [("floating", False)]
+    if (args.layout, args.randomise) != ("floating", False):  # the asked set-up against the plain one, alternating
+        variants = [(args.layout, args.randomise), ("floating", False)]
+        result["compared"] = {"layout": args.layout, "randomise": args.randomise}
     for w in worker_counts:
-        r = throughput(args.count, w, info["backend"], antialias=args.antialias)
-        result["throughput"].append(r)
-        print(f"{w:7d} {r['images']:6d} {r['seconds']:8.1f} {r['images_per_s']:7.1f} {r['steady_images_per_s']:13.1f} {r['bytes_per_image'] / 1024:7.0f}")
+        rates = {}
+        for layout, randomise in variants:
+            r = throughput(args.count, w, info["backend"], antialias=args.antialias, layout=layout, randomise=randomise)
+            r = {"layout": layout, "randomise": randomise, **r}
+            rates[(layout, randomise)] = r
+            result["throughput"].append(r)
+            name = f" {layout}{' + randomised' if randomise else ''}" if len(variants) > 1 else ""
+            print(f"{w:7d} {r['images']:6d} {r['seconds']:8.1f} {r['images_per_s']:7.1f} "
+                  f"{r['steady_images_per_s']:13.1f} {r['bytes_per_image'] / 1024:7.0f}{name}")
+        if len(variants) > 1:
+            a, b = rates[variants[0]], rates[variants[1]]
+            ratio = {"workers": w, "end_to_end": round(a["images_per_s"] / b["images_per_s"], 3),
+                     "steady": round(a["steady_images_per_s"] / b["steady_images_per_s"], 3)}
+            result.setdefault("ratios", []).append(ratio)
+            print(f"        ratio to the plain floating scene: {ratio['end_to_end']:.2f} end to end, "
+                  f"{ratio['steady']:.2f} steady")
     if not args.skip_memory:
         print(f"\nworker memory over {args.renders} renders (RSS sampled every 50):")
         for b in backends.available_backends():

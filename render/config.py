@@ -62,6 +62,10 @@ class RenderConfig:
         ambient: ``"flat"`` (grey, 0.15-0.5) or ``"environment"``: the same
             strength in the mean colour of the image's background, as an
             environment map's diffuse light would tint the objects (object scene).
+        layout: ``"floating"`` (targets and occluders in the air before a
+            background image) or ``"tabletop"`` (everything dropped onto a
+            textured plane with MuJoCo, cameras on a shell;
+            :mod:`pvbench.render.tabletop`; object scene).
         textures: ``"procedural"`` (wood, stone, fabric and tiles,
             :mod:`pvbench.render.textures`), a folder of the user's texture
             sets, or None: the primitives' and patches' surfaces. With a set,
@@ -115,6 +119,7 @@ class RenderConfig:
     ambient: str = "flat"
     metallic: tuple[float, float] | None = None
     textures: str | None = None
+    layout: str = "floating"
     roughness: tuple[float, float] | None = None
     backgrounds: str | None = None
     depth_scale: float = 0.1
@@ -152,7 +157,7 @@ class RenderConfig:
         else:
             d["light_kinds"] = list(self.light_kinds)
         for k, default in (("shadows", False), ("ambient", "flat"), ("metallic", None), ("roughness", None),
-                           ("textures", None)):
+                           ("textures", None), ("layout", "floating")):
             if d[k] == default:
                 del d[k]
             elif isinstance(d[k], tuple):

@@ -109,6 +109,8 @@ class Engine:
         inner._configure_shadow_mapping_viewport = _configure_shadow_viewport.__get__(inner)
         inner._get_light_cam_matrices = _light_cam_matrices.__get__(inner)
         self.shadows = shadows
+        #: nodes that receive shadows but do not bound the shadow cameras (a support plane metres wide)
+        self.shadow_receivers: set[str] = set()
         self._inner = inner
         # OSMesa has no framebuffer objects: one single-sample pass gives colour and depth
         self.antialias = antialias and self.renderer._platform.supports_framebuffers()
@@ -374,12 +376,15 @@ class Engine:
     def _shadow_box(self, keys) -> tuple[np.ndarray, float] | None:
         """Centre (GL camera frame) and radius of a sphere around the posed boxes of ``keys``."""
         pts = [(scale * self._corners[k]) @ T[:3, :3].T + T[:3, 3] for k, (T, scale) in self._placed.items()
-               if k in set(keys)]
+               if k in set(keys) and k not in self.shadow_receivers]
         if not pts:
             return None
         P = np.concatenate(pts) * np.array([1.0, -1.0, -1.0])  # OpenCV -> GL camera axes
         lo, hi = P.min(axis=0), P.max(axis=0)
-        return 0.5 * (lo + hi), max(0.5 * float(np.linalg.norm(hi - lo)), 1e-3)
+        radius = max(0.5 * float(np.linalg.norm(hi - lo)), 1e-3)
+        if set(keys) & self.shadow_receivers:  # room for the shadows cast onto a receiver around the casters
+            radius *= 1.5
+        return 0.5 * (lo + hi), radius
 
     def render_depth(self, keys: list[str]) -> np.ndarray:
         """Depth only (H, W) float32 metres of ``keys`` alone."""

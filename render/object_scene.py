@@ -62,7 +62,8 @@ from pvbench.render.backgrounds import make_backgrounds, texture
 from pvbench.render.config import RenderConfig, image_seed
 from pvbench.render.effects import apply_effects
 from pvbench.render.engine import Engine, Light
-from pvbench.render.textures import patch_texture, texture_bank
+from pvbench.render import tabletop
+from pvbench.render.textures import patch_texture, procedural_bank, texture_bank
 
 DEPTH_EQ = 1e-4  # metres: "same surface" when comparing depths
 #: An occluder moved to its chosen place is re-rendered (not predicted from the
@@ -148,10 +149,26 @@ class ObjectScene:
         self.primitive_keys = prim
         #: a user's distractor meshes (``RenderConfig.distractor_dir``): key -> diameter
         self.distractor_keys = {}
+        distractor_vertices = {}
         for i, mesh in enumerate(load_distractors(config.distractor_dir)):
             key = f"distractor-{i}"
             self.engine.add_mesh(key, mesh, color_factor=mesh.colors is None)
             self.distractor_keys[key] = mesh.diameter
+            distractor_vertices[key] = mesh.vertices
+        #: model-frame vertices of every droppable node (the tabletop's physics uses their hulls)
+        self._vertices: dict[str, np.ndarray] = {target_key(i): models.mesh(i).vertices for i in models.infos}
+        if self.textures:
+            self._vertices.update({key: verts for key, verts, _, _, _ in textured_primitive_meshes()})
+        else:
+            self._vertices.update({key: mesh.vertices for key, mesh in primitive_meshes()})
+        self._vertices.update(distractor_vertices)
+        self._hulls: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        if config.layout == "tabletop":
+            self.engine.add_textured_mesh(tabletop.TABLE_KEY, *tabletop.plane_mesh())
+            self.engine.shadow_receivers = {tabletop.TABLE_KEY}
+            self.table_textures = self.textures or procedural_bank()
+        elif config.layout != "floating":
+            raise PvbenchError(f"layout '{config.layout}': expected floating or tabletop")
         #: the nodes whose colour is a per-image tint (primitives, uncoloured distractor meshes)
         self.engine_tints = self.engine.tinted_keys()
         self.backgrounds = make_backgrounds(config.backgrounds)
@@ -175,6 +192,8 @@ class ObjectScene:
 
     def _attempt(self, rng: np.random.Generator, ids: list[int]):
         """One draw of the image: ``(rgb, depth_raw, labels, masks, visibs)``, or why it failed."""
+        if self.cfg.layout == "tabletop":
+            return self._attempt_tabletop(rng, ids)
         targets = self._measure_targets(rng, ids)
         if isinstance(targets, str):
             return targets
@@ -317,6 +336,230 @@ class ObjectScene:
         }
         prims = {k: d for k, d in self.primitive_keys.items() if k not in used}
         return OccluderContext(objs, prims, partial(patch_texture, self.textures) if self.textures else texture)
+
+    # --- the tabletop layout (render/tabletop.py) ---------------------------------
+
+    def _hull(self, key: str) -> tuple[np.ndarray, np.ndarray]:
+        """``(convex hull vertices, bounding-box centre)`` of a node's mesh, model frame, unscaled."""
+        if key not in self._hulls:
+            V = self._vertices[key]
+            self._hulls[key] = (tabletop.hull_vertices(V), 0.5 * (V.min(axis=0) + V.max(axis=0)))
+        return self._hulls[key]
+
+    def _attempt_tabletop(self, rng: np.random.Generator, ids: list[int]):
+        """One tabletop draw: drop, choose a camera, slide occluders (see :mod:`pvbench.render.tabletop`)."""
+        eng, cfg = self.engine, self.cfg
+        d_target = float(np.mean([self.models.mesh(i).diameter for i in ids]))
+        pool = [(k, d, False) for k, d in self._context(set()).object_keys.items()]
+        pool += [(k, d, True) for k, d in self.primitive_keys.items()]
+        pool += [(k, d, True) for k, d in self.distractor_keys.items()]
+        per_lo, per_hi = cfg.occluders_per_target
+        n_dis = int(rng.integers(cfg.distractors[0], cfg.distractors[1] + 1))
+        n_extra = min(len(pool), n_dis + per_hi * len(ids) * (cfg.occlusion.high > 0))
+        picks = [pool[i] for i in rng.permutation(len(pool))[:n_extra]]
+        items: list[tabletop.Dropped] = []
+        hulls = []
+        for key, diameter, rescale in [(target_key(i), 0.0, False) for i in ids] + picks:
+            scale = float(rng.uniform(0.7, 1.6) * d_target / diameter) if rescale else 1.0
+            if key in self.engine_tints:
+                eng.set_tint(key, [*rng.uniform(0.15, 0.9, 3), 1.0])
+            self._dress(rng, key)
+            hull, centre = self._hull(key)
+            hulls.append(scale * hull)
+            obj_id = ids[len(items)] if len(items) < len(ids) else None
+            items.append(tabletop.Dropped(key, scale, np.eye(4), 0.0, scale * centre, obj_id))
+        poses = tabletop.drop(rng, hulls, spread=len(ids))
+        if isinstance(poses, str):
+            return poses
+        for item, hull, T in zip(items, hulls, poses):
+            item.T = T
+            item.radius = tabletop.footprint(hull, T, item.centre)
+        # each target's occluders: the extra objects after the distractors, in turn
+        extras = items[len(ids):]
+        reserved = {i: [o for j, o in enumerate(extras[n_dis:]) if j % len(ids) == k] for k, i in enumerate(ids)}
+        eng.set_texture(tabletop.TABLE_KEY, self.table_textures[int(rng.integers(len(self.table_textures)))])
+        eng.set_tint(tabletop.TABLE_KEY, [*rng.uniform(0.75, 1.0, 3), 1.0])
+        occs = [cfg.occlusion.draw(rng) for _ in ids]
+        elevation = tabletop.ELEVATION_DEG if max(occs) <= tabletop.LOW_VIEW_OCCLUSION else tabletop.LOW_ELEVATION_DEG
+        keys = [o.key for o in items] + [tabletop.TABLE_KEY]
+        by_id = {o.obj_id: o for o in items if o.obj_id is not None}
+        fallen = {o.key: o.T for o in items}
+        why = "no camera tried"
+        for _ in range(tabletop.CAMERA_TRIES):  # cameras for this drop, each with its own occluder slides
+            for o in items:
+                o.T = fallen[o.key]
+            poi = np.mean([o.centre_world() for o in items[: len(ids)]], axis=0)  # every target in view
+            Tw2c = tabletop.shell_camera(rng, poi, cfg.distance, cfg.max_inplane_deg, elevation)
+            targets = self._view(Tw2c, items, ids, occs, keys)
+            if isinstance(targets, str):
+                why = targets
+                continue
+            used: set[str] = set()
+
+            def place(t: _Target, need: int, others: np.ndarray) -> bool:
+                # every object on the table that has not been moved, the widest first (the likeliest to
+                # cover enough), its own occluders first among equals
+                order = sorted(extras, key=lambda o: (-round(o.radius, 2), o not in reserved[t.obj_id]))
+                for o in order:
+                    if o.key in used:
+                        continue
+                    if self._slide(rng, t, by_id[t.obj_id], o, need, others, Tw2c, items):
+                        used.add(o.key)
+                        return True
+                return False
+
+            why = oc.hide_targets(rng, targets, cfg.occluders_per_target, place,
+                                  "a target is hidden beyond its occlusion")
+            if why:
+                continue
+            frame = self._final_pass(rng, targets, keys, [])
+            if not isinstance(frame, str):
+                return frame
+            why = frame
+        return f"no camera on the shell for this drop ({why})"
+
+    def _view(self, Tw2c: np.ndarray, items, ids: list[int], occs: list[float], keys: list[str]):
+        """The targets seen from camera ``Tw2c`` (world to camera) as they fell, or why this camera is refused."""
+        eng, cam = self.engine, self.cam
+        for o in items:
+            eng.place(o.key, Tw2c @ o.T, o.scale)
+        eng.place(tabletop.TABLE_KEY, Tw2c)
+        boxes: list = []
+        for o in items[: len(ids)]:
+            mesh = self.models.mesh(o.obj_id)
+            box = oc.target_box(cam.K, Tw2c @ o.T, mesh, bbox_corners(mesh.vertices), cam.width, cam.height, boxes,
+                                self.cfg.truncation)
+            if box is None:
+                return "a target out of view or overlapping another"
+            boxes.append(box)
+        scene = eng.render_depth(keys)
+        targets = []
+        for o, occ in zip(items[: len(ids)], occs):
+            d = eng.render_depth([o.key])
+            full = d > 0
+            n_in = int(full.sum())
+            if n_in < 30:
+                return "a target is too small in the image"
+            T = Tw2c @ o.T
+            px_all = n_in + labelling.pixels_beyond_border(cam, self.models, o.obj_id, T, full)
+            visible = full & (np.abs(scene - d) <= DEPTH_EQ)
+            if 1.0 - visible.sum() / px_all > occ + oc.AIM:
+                return "a target hidden beyond its occlusion by the fallen objects"
+            targets.append(_Target(o.obj_id, T, occ, full, d, px_all, visible))
+        return targets
+
+    def _slide(self, rng: np.random.Generator, t: _Target, target, o, need: int, others: np.ndarray,
+               Tw2c: np.ndarray, items) -> bool:
+        """Slide dropped object ``o`` over the table onto a line of sight to ``t`` until it hides ``need``
+        more of its pixels; False (``o`` left where it fell) when no position does.
+
+        Two sight lines: to the target's visible centroid (the most cover, where ``o`` stands tall enough
+        to meet it in front of the target) and to its lowest visible part (``o`` then hides it from below,
+        as a shorter object in front of another does).
+        """
+        eng, cam = self.engine, self.cam
+        aim = oc.aim_at(t)
+        if aim is None:
+            return False
+        tol = aim.tol
+        C = tabletop.camera_centre(Tw2c)
+        R_c2w = Tw2c[:3, :3].T
+        c_o = o.centre_world()
+        horiz = target.centre_world()[:2] - C[:2]
+        dist = float(np.linalg.norm(horiz))
+        u = horiz / dist
+        perp = np.array([-u[1], u[0]])
+        room = dist - (target.radius + o.radius + 0.005)  # the farthest o may stand without touching the target
+        sign = 1.0 if rng.random() < 0.5 else -1.0
+        for A in (None, self._low_point(t, Tw2c)):
+            if A is None:  # the visible centroid's ray
+                (cu, cv) = aim.centre
+                ray = R_c2w @ np.array([(cu - cam.cx) / cam.fx, (cv - cam.cy) / cam.fy, 1.0])
+            else:
+                ray = A - C
+            if ray[2] >= -1e-6:
+                continue
+            X = C + (c_o[2] - C[2]) / ray[2] * ray  # where the sight line crosses o's centre height
+            along = float((X[:2] - C[:2]) @ u)
+            if along > room:  # it meets that height behind the target: o stands just in front of it
+                X[:2] -= (along - room) * u
+                along = room
+            if along < 0.05:
+                continue
+            if self._slide_at(t, o, need, others, Tw2c, items, X[:2], perp, sign, tol, target.radius):
+                return True
+        eng.place(o.key, Tw2c @ o.T, o.scale)
+        return False
+
+    def _low_point(self, t: _Target, Tw2c: np.ndarray) -> np.ndarray | None:
+        """World point of the lowest fifth (in world height) of ``t``'s visible pixels, from its depth."""
+        cam = self.cam
+        v, u = np.nonzero(t.visible)
+        if len(u) < 5:
+            return None
+        z = t.depth[v, u].astype(np.float64)
+        P = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], axis=1)
+        W = (P - Tw2c[:3, 3]) @ Tw2c[:3, :3]  # camera to world: R^T (p - t)
+        low = W[W[:, 2] <= np.percentile(W[:, 2], 20)]
+        return low.mean(axis=0)
+
+    def _slide_at(self, t: _Target, o, need: int, others: np.ndarray, Tw2c: np.ndarray, items, X: np.ndarray,
+                  perp: np.ndarray, sign: float, tol: int, target_radius: float) -> bool:
+        """:meth:`_slide` from ground point ``X``: a bisection sideways on each side for the wanted cover."""
+        eng = self.engine
+        c_o = o.centre_world()
+
+        def pose(lateral: float) -> np.ndarray:
+            T = o.T.copy()
+            T[:2, 3] += X + lateral * perp - c_o[:2]
+            return T
+
+        def cover(lateral: float) -> tuple[np.ndarray, int]:
+            eng.place(o.key, Tw2c @ pose(lateral), o.scale)
+            sil = eng.render_mask([o.key])
+            return sil, int((sil & t.visible).sum())
+
+        sil0, covered0 = cover(0.0)
+        if covered0 < need - tol:
+            return False
+        # a small sideways move shifts the silhouette almost rigidly in the image: search with the
+        # rendered silhouette shifted (numpy), then render where it lands (and correct, at most twice)
+        cam = self.cam
+        centre = Tw2c[:3, :3] @ np.array([*X, c_o[2]]) + Tw2c[:3, 3]
+        side_c = Tw2c[:3, :3] @ np.array([*(X + 0.01 * perp), c_o[2]]) + Tw2c[:3, 3]
+        J = 100.0 * (np.array([cam.fx * side_c[0] / side_c[2] - cam.fx * centre[0] / centre[2],
+                               cam.fy * side_c[1] / side_c[2] - cam.fy * centre[1] / centre[2]]))  # px per metre
+
+        def predicted(lateral: float) -> int:
+            dx, dy = (int(round(v)) for v in lateral * J)
+            return int((shift_mask(sil0, dx, dy) & t.visible).sum())
+
+        for side in (sign, -sign):  # a bisection on each side of the sight line
+            lo, hi = 0.0, target_radius + o.radius + 0.05
+            lateral, sil, covered = 0.0, sil0, covered0
+            for _ in range(3):  # rendered checks
+                if abs(covered - need) <= tol:
+                    break
+                if covered > need:
+                    lo = lateral
+                else:
+                    hi = lateral
+                a, b = lo, hi
+                for _ in range(14):  # on the shifted silhouette
+                    mid = 0.5 * (a + b)
+                    c = predicted(side * mid)
+                    if abs(c - need) <= tol // 2:
+                        break
+                    a, b = (mid, b) if c > need else (a, mid)
+                lateral = mid
+                sil, covered = cover(side * lateral)
+            xy = X + side * lateral * perp
+            if abs(covered - need) <= tol and not (sil & others).any() and tabletop.clear_of(items, o, xy):
+                o.T = pose(side * lateral)
+                eng.place(o.key, Tw2c @ o.T, o.scale)
+                t.visible &= ~sil
+                return True
+        return False
 
     def _dress(self, rng: np.random.Generator, key: str) -> None:
         """A random texture set of ``config.textures`` on a primitive (nothing for other nodes, or without sets)."""

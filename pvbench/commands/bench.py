@@ -51,6 +51,12 @@ def _render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--executor", default="local", choices=["local", "ray"],
                         help="ray: time Ray tasks (files written by the driver, and by the tasks) against local "
                              "workers at each worker count, and report the overhead (the ray extra)")
+    parser.add_argument("--layout", default="floating", choices=["floating", "tabletop"],
+                        help="object scene layout to time; other than floating, the plain floating scene is "
+                             "timed too and the ratio reported")
+    parser.add_argument("--randomise", action="store_true",
+                        help="every randomisation on (lights of every kind with shadows, environment ambient, "
+                             "random materials, procedural textures, camera effects, 3-6 distractors)")
     parser.add_argument("--repeats", type=int, default=3,
                         help="with --executor ray: alternating runs per mode, medians reported (3)")
 
@@ -65,6 +71,7 @@ def _render_run(args: argparse.Namespace) -> int:
         count=args.count, workers=_ints(args.workers, "--workers", "1,2"), renders=args.renders,
         backend=args.backend, json=args.json, skip_memory=args.skip_memory, antialias=args.antialias,
         scene=args.scene, env=_list(args.env) or (), executor=args.executor, repeats=args.repeats,
+        layout=args.layout, randomise=args.randomise,
     ))
 
 

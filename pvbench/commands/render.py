@@ -72,9 +72,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="largest share of a target's silhouette that may lie outside the image (0: none); "
                         "the pixels beyond the border count towards its occlusion, as in BOP, so --occlusion's "
                         "maximum bounds the truncation too")
-    p.add_argument("--distractor-count", default="0", metavar="N|MIN:MAX",
+    p.add_argument("--layout", default="floating", choices=["floating", "tabletop"],
+                   help="floating: objects in the air before a background (default); tabletop: targets, "
+                        "distractors and occluders dropped onto a textured plane with MuJoCo physics, cameras on "
+                        "a shell around them (object scene)")
+    p.add_argument("--distractor-count", default=None, metavar="N|MIN:MAX",
                    help="unlabelled objects per image (object scene): other objects of the set, tinted primitives "
-                        "and --distractors meshes, each clear of every target (0)")
+                        "and --distractors meshes, each clear of every target (0; tabletop: 3:6, on the table)")
     p.add_argument("--distractors", type=Path, metavar="DIR",
                    help="a folder of your own meshes (PLY, OBJ, STL, ...) to add to the distractors")
     p.add_argument("--effects", default="none", metavar="LIST",
@@ -176,6 +180,8 @@ def build_config(args: argparse.Namespace):
         inplane["max_inplane_deg"] = float(args.inplane)
     if not 0.0 <= args.truncation < 1.0:
         raise PvbenchError(f"--truncation {args.truncation:g}: expected a share of the silhouette in [0, 1)")
+    if args.distractor_count is None:
+        args.distractor_count = "3:6" if args.layout == "tabletop" and args.scene == "object" else "0"
     n_dis = _range(args.distractor_count, "distractor-count", int)
     if n_dis[0] < 0:
         raise PvbenchError(f"--distractor-count '{args.distractor_count}': expected counts >= 0")
@@ -189,16 +195,22 @@ def build_config(args: argparse.Namespace):
         raise PvbenchError(f"--lights '{args.lights}': expected counts in 0..{MAX_LIGHTS}")
     light_kinds = parse_light_kinds(args.light_kinds)
     materials = parse_materials(args.materials)
+    if args.layout == "tabletop":
+        kinds = parse_kinds(args.occluders)
+        if not set(kinds) & {"objects", "primitives"}:
+            raise PvbenchError(f"--occluders {args.occluders}: the tabletop layout's occluders stand on the table; "
+                               "give objects and/or primitives (patches are the floating layout's)")
     textures = args.textures
     if textures is not None and textures != "procedural":
         textures = str(Path(textures).resolve())
     lighting = {"lights": n_lights, "light_kinds": light_kinds, "shadows": bool(args.shadows),
-                "ambient": args.ambient, "textures": textures, **materials}
+                "ambient": args.ambient, "textures": textures, "layout": args.layout, **materials}
     if args.scene != "object":
         changed = [flag for flag, on in (("--lights", n_lights != (1, 3)), ("--light-kinds", light_kinds != ("directional",)),
                                          ("--shadows", args.shadows), ("--ambient", args.ambient != "flat"),
                                          ("--materials", any(v is not None for v in materials.values())),
-                                         ("--textures", textures is not None)) if on]
+                                         ("--textures", textures is not None),
+                                         ("--layout", args.layout != "floating")) if on]
         if changed:
             raise PvbenchError(f"{', '.join(changed)}: the object scene's lighting and materials; the robot scene "
                                "lights its environment itself")

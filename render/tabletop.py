@@ -1,0 +1,196 @@
+"""The tabletop layout (``--layout tabletop``): objects dropped onto a textured plane, cameras on a shell.
+
+As BOP's physically based training images are made (BlenderProc), per image:
+
+1. the targets, the distractors and each target's occluders (other objects of
+   the set, primitives scaled to 0.5-1.5 target diameters, the user's
+   ``--distractors`` meshes) are dropped from random poses 5-50 cm above a
+   plane with MuJoCo (their convex hulls collide) and come to rest there
+   (:func:`drop`);
+2. a camera is drawn on a shell around a point of interest (the targets'
+   mean rest position, jittered by up to 10 cm so targets are not always at
+   the image centre): distance ``RenderConfig.distance``, elevation 5-89 degrees, any
+   azimuth, the in-plane rotation of ``max_inplane_deg``; it is kept when every
+   target is in view (its projected box inside the image and apart from the
+   others', as in the floating layout) and no target is hidden beyond its
+   requested occlusion by the objects as they fell;
+3. a target that must be hidden more gets one of its occluders slid over the
+   table (its resting orientation and height kept, clear of every other
+   object's footprint) onto the line of sight to the target's visible
+   centroid, then sideways until it covers the wanted share: the requested
+   occlusion is reached by choosing the camera and the drop, and an image for
+   which neither works is drawn again;
+4. the colour + depth pass of everything, the plane included (its depth is in
+   the depth image, as in BOP's), over a background beyond the plane.
+
+The world frame has +z up and the plane at z = 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pvbench.geometry.rotations import random_rotation
+
+#: the plane's half side, metres
+PLANE_HALF = 1.5
+#: texture repeats over the plane's side
+PLANE_REPEATS = 6.0
+#: objects start within this radius of the origin, metres
+DROP_RADIUS = 0.2
+TIMESTEP = 0.002
+#: simulated seconds at most, and from when a scene at rest may stop early
+SETTLE_S, SETTLE_MIN_S = 1.5, 0.3
+#: cameras tried per drop
+CAMERA_TRIES = 24
+ELEVATION_DEG = (5.0, 89.0)
+#: a target to be hidden by more than this is seen from LOW_ELEVATION_DEG: from above, an object
+#: standing in front of it hides little
+LOW_VIEW_OCCLUSION = 0.2
+LOW_ELEVATION_DEG = (5.0, 40.0)
+#: largest jitter of the point of interest, metres
+POI_JITTER = 0.1
+TABLE_KEY = "table"
+
+
+@dataclass
+class Dropped:
+    """One object on the table: its engine key, scale, pose (model to world, 4x4), footprint radius
+    (xy, metres, about its rest centre) and, for a target, its object id."""
+
+    key: str
+    scale: float
+    T: np.ndarray
+    radius: float
+    centre: np.ndarray  # (3,) model-frame bounding-box centre, scaled
+    obj_id: int | None = None
+
+    def centre_world(self) -> np.ndarray:
+        return self.T[:3, :3] @ self.centre + self.T[:3, 3]
+
+
+def plane_mesh() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(vertices, faces, uv)`` of the square plane at z = 0, facing +z."""
+    h = PLANE_HALF
+    V = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    uv = (V[:, :2] + h) / (2 * h) * PLANE_REPEATS
+    return V, F, uv
+
+
+def hull_vertices(vertices: np.ndarray) -> np.ndarray:
+    """The convex hull's vertices (what MuJoCo collides; fewer to compile)."""
+    import trimesh
+
+    return np.asarray(trimesh.Trimesh(vertices, process=False).convex_hull.vertices, dtype=np.float64)
+
+
+def _quat_wxyz(R: np.ndarray) -> np.ndarray:
+    import mujoco
+
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=np.float64).ravel())
+    return q
+
+
+def drop(rng: np.random.Generator, hulls: list[np.ndarray], spread: int = 1) -> list[np.ndarray] | str:
+    """Drop bodies with the (scaled) hull vertices ``hulls`` onto the plane; their rest poses (model to world),
+    or why the drop failed (the physics diverged, or an object left the table).
+
+    With ``spread`` > 1 the first ``spread`` bodies (the targets) start around a ring of radius 0.1-0.2 m,
+    at even angles, so that they come to rest apart; the others anywhere within :data:`DROP_RADIUS`.
+    """
+    import mujoco
+
+    parts, bodies = [], []
+    phase = rng.uniform(0, 2 * np.pi)
+    for i, hull in enumerate(hulls):
+        parts.append(f'<mesh name="m{i}" vertex="{" ".join(f"{v:.6g}" for v in hull.ravel())}"/>')
+        r = float(np.linalg.norm(hull - hull.mean(axis=0), axis=1).max())
+        if i < spread and spread > 1:
+            a = phase + 2 * np.pi * i / spread + rng.uniform(-0.3, 0.3)
+            xy = rng.uniform(0.5, 1.0) * np.array([np.cos(a), np.sin(a)])
+        else:
+            xy = rng.uniform(-1, 1, 2)
+            while np.hypot(*xy) > 1:
+                xy = rng.uniform(-1, 1, 2)
+        pos = np.array([*(DROP_RADIUS * xy), r + rng.uniform(0.05, 0.5)])
+        q = _quat_wxyz(random_rotation(rng))
+        bodies.append(f'<body name="b{i}" pos="{pos[0]:.6g} {pos[1]:.6g} {pos[2]:.6g}" '
+                      f'quat="{q[0]:.9g} {q[1]:.9g} {q[2]:.9g} {q[3]:.9g}"><freejoint/>'
+                      f'<geom type="mesh" mesh="m{i}" density="400" condim="6" friction="0.8 0.02 0.01"/></body>')
+    xml = (f'<mujoco><option timestep="{TIMESTEP}"/><asset>{"".join(parts)}</asset><worldbody>'
+           f'<geom type="plane" size="{PLANE_HALF} {PLANE_HALF} 0.1"/>{"".join(bodies)}</worldbody></mujoco>')
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    steps, early = int(SETTLE_S / TIMESTEP), int(SETTLE_MIN_S / TIMESTEP)
+    for step in range(steps):
+        mujoco.mj_step(model, data)
+        if step >= early and step % 25 == 0 and float(np.abs(data.qvel).max()) < 2e-3:
+            break
+    if not np.all(np.isfinite(data.qpos)):
+        return "the drop's physics diverged"
+    poses = []
+    for i in range(len(hulls)):
+        g = i + 1  # geom 0 is the plane
+        Rq = np.zeros(9)
+        mujoco.mju_quat2Mat(Rq, model.mesh_quat[i])
+        Rm = Rq.reshape(3, 3)
+        Rg = data.geom_xmat[g].reshape(3, 3)
+        # MuJoCo keeps a mesh in its inertial frame: v_geom = Rm^T (v - mesh_pos)
+        T = np.eye(4)
+        T[:3, :3] = Rg @ Rm.T
+        T[:3, 3] = data.geom_xpos[g] - T[:3, :3] @ model.mesh_pos[i]
+        if abs(T[2, 3]) > 1.0 or np.hypot(*T[:2, 3]) > 0.8 * PLANE_HALF:
+            return "an object left the table"
+        poses.append(T)
+    return poses
+
+
+def footprint(hull: np.ndarray, T: np.ndarray, centre: np.ndarray) -> float:
+    """Largest horizontal distance from the rest centre to a hull vertex, metres."""
+    P = hull @ T[:3, :3].T + T[:3, 3]
+    c = T[:3, :3] @ centre + T[:3, 3]
+    return float(np.hypot(P[:, 0] - c[0], P[:, 1] - c[1]).max())
+
+
+def shell_camera(rng: np.random.Generator, poi: np.ndarray, distance: tuple[float, float],
+                 max_inplane_deg: float, elevation_deg: tuple[float, float] = ELEVATION_DEG) -> np.ndarray:
+    """World-to-camera (OpenCV axes) of a camera on a shell around ``poi``, looking at it."""
+    r = rng.uniform(*distance)
+    el = np.radians(rng.uniform(*elevation_deg))
+    az = rng.uniform(0, 2 * np.pi)
+    target = poi + np.array([*rng.uniform(-POI_JITTER, POI_JITTER, 2), 0.0])
+    C = target + r * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    z = (target - C) / np.linalg.norm(target - C)
+    up = np.array([0.0, 0.0, 1.0])
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-6:  # looking straight down
+        x = np.array([1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    g = np.radians(rng.uniform(-max_inplane_deg, max_inplane_deg))
+    c, s = np.cos(g), np.sin(g)
+    x, y = c * x + s * y, -s * x + c * y
+    R_c2w = np.stack([x, y, z], axis=1)
+    T = np.eye(4)
+    T[:3, :3] = R_c2w.T
+    T[:3, 3] = -R_c2w.T @ C
+    return T
+
+
+def camera_centre(T_w2c: np.ndarray) -> np.ndarray:
+    return -T_w2c[:3, :3].T @ T_w2c[:3, 3]
+
+
+def clear_of(items: list[Dropped], moving: Dropped, xy: np.ndarray, margin: float = 0.005) -> bool:
+    """``moving``'s footprint at ground point ``xy`` overlaps no other object's."""
+    for o in items:
+        if o is moving:
+            continue
+        c = o.centre_world()
+        if np.hypot(*(c[:2] - xy)) < o.radius + moving.radius + margin:
+            return False
+    return True

@@ -1,0 +1,78 @@
+"""The tabletop layout (`pvbench render --layout tabletop`): objects dropped onto a plane, cameras on a shell."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from pvbench.cli import main
+from pvbench.dataset import BopDataset
+from pvbench.render import tabletop
+from helpers import tree_digest
+
+BASE = ["render", "--objects", "duck", "--size", "320x240", "--split", "train", "--one-per-image",
+        "--layout", "tabletop", "--count", "4", "--seed", "2"]
+
+
+def test_a_dropped_box_comes_to_rest_on_the_plane_the_same_way_for_a_seed():
+    import trimesh
+
+    box = np.asarray(trimesh.creation.box((0.08, 0.05, 0.03)).vertices) + [0.2, 0.0, 0.0]  # off its own origin
+    a = tabletop.drop(np.random.default_rng(4), [box, box * 0.5])
+    b = tabletop.drop(np.random.default_rng(4), [box, box * 0.5])
+    assert not isinstance(a, str)
+    for T, V, U in zip(a, [box, box * 0.5], b):
+        assert np.array_equal(T, U)
+        world = V @ T[:3, :3].T + T[:3, 3]
+        assert abs(world[:, 2].min()) < 0.003  # resting on the plane (contact penetration aside)
+        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+        # a box rests on a face: one of its axes is vertical
+        assert np.abs(T[2, :3]).max() > 0.999
+
+
+def test_the_shell_camera_looks_at_the_point_of_interest():
+    rng = np.random.default_rng(0)
+    poi = np.array([0.1, -0.05, 0.02])
+    for _ in range(50):
+        T = tabletop.shell_camera(rng, poi, (0.5, 1.0), 45.0)
+        R = T[:3, :3]
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+        assert np.linalg.det(R) > 0
+        C = tabletop.camera_centre(T)
+        assert 0.45 < np.linalg.norm(C - poi) < 1.15
+        elevation = np.degrees(np.arcsin((C[2] - poi[2]) / np.linalg.norm(C - poi)))
+        assert 2.0 < elevation < 90.0
+        p = T[:3, :3] @ poi + T[:3, 3]
+        assert p[2] > 0 and np.hypot(p[0], p[1]) / p[2] < 0.25  # the jittered aim keeps it near the centre
+
+
+@pytest.mark.slow
+def test_tabletop_images_have_their_occlusion_exact_labels_and_the_same_bytes(tmp_path):
+    args = [*BASE, "--occlusion", "0.3", "--shadows", "--textures", "procedural"]
+    assert main([*args, "--out", str(tmp_path / "one")]) == 0  # pvbench check at the end: masks vs models
+    assert main([*args, "--out", str(tmp_path / "two"), "--workers", "2", "--no-check"]) == 0
+    assert tree_digest(tmp_path / "one") == tree_digest(tmp_path / "two")
+    data = BopDataset(tmp_path / "one", "train")
+    for label in data.labels:
+        (t,) = label.targets
+        assert abs(t.visib_fract - 0.7) <= 0.05, t.visib_fract
+        sample = data.load(label)
+        assert (sample.depth > 0).mean() > 0.3  # the table is in the depth image
+    config = json.loads((tmp_path / "one" / "pvbench_manifest.json").read_text())["config"]
+    assert config["layout"] == "tabletop" and config["distractors"] == [3, 6]
+    unoccluded = [*BASE, "--occlusion", "0", "--out", str(tmp_path / "free"), "--no-check"]
+    assert main(unoccluded) == 0
+    for label in BopDataset(tmp_path / "free", "train").labels:
+        assert label.targets[0].visib_fract >= 0.95
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--occluders", "patches"], "the tabletop layout's occluders stand on the table"),
+    (["--scene", "robot"], "--layout: the object scene's"),
+])
+def test_tabletop_input_errors(tmp_path, capsys, flags, message):
+    assert main([*BASE, *flags, "--out", str(tmp_path / "x")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
