@@ -171,6 +171,8 @@ class ObjectScene:
             raise PvbenchError(f"layout '{config.layout}': expected floating or tabletop")
         #: the nodes whose colour is a per-image tint (primitives, uncoloured distractor meshes)
         self.engine_tints = self.engine.tinted_keys()
+        #: the world's up axis in the camera frame while a tabletop image is lit (None: the floating layout)
+        self._up: np.ndarray | None = None
         self.backgrounds = make_backgrounds(config.backgrounds)
 
     def gl_info(self) -> dict:
@@ -412,7 +414,11 @@ class ObjectScene:
                                   "a target is hidden beyond its occlusion")
             if why:
                 continue
-            frame = self._final_pass(rng, targets, keys, [])
+            self._up = Tw2c[:3, 2].copy()  # the world's up in the camera: lights shine down onto the table
+            try:
+                frame = self._final_pass(rng, targets, keys, [])
+            finally:
+                self._up = None
             if not isinstance(frame, str):
                 return frame
             why = frame
@@ -649,6 +655,11 @@ class ObjectScene:
             d = rng.normal(size=3)
             d[2] = abs(d[2]) + 0.3  # shine into the scene, from the camera's side
             d /= np.linalg.norm(d)
+            if self._up is not None and d @ self._up > -0.25:  # on the table: from above it, not below
+                h = d - (d @ self._up) * self._up  # keep the heading, tilt it down by 15-70 degrees
+                h = h / np.linalg.norm(h) if np.linalg.norm(h) > 1e-9 else np.cross(self._up, [1.0, 0.0, 0.0])
+                c = -(0.25 + 0.7 * float(rng.random()))
+                d = np.sqrt(1.0 - c * c) * h / np.linalg.norm(h) + c * self._up
             colour = np.clip(1.0 - rng.uniform(0, 0.25, 3), 0, 1)
             intensity = float(rng.uniform(1.5, 5.0))
             if kind == "directional":

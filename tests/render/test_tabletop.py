@@ -76,3 +76,26 @@ def test_tabletop_input_errors(tmp_path, capsys, flags, message):
     assert main([*BASE, *flags, "--out", str(tmp_path / "x")]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_tabletop_lights_shine_down_onto_the_table(models):
+    """Lights drawn for a tabletop image come from above the plane (their direction has a downward part)."""
+    from pvbench.occluders.occlusion import OcclusionSpec
+    from pvbench.render.config import RenderConfig
+    from pvbench.render.object_scene import ObjectScene
+
+    scene = ObjectScene(RenderConfig(objects=("duck",), occlusion=OcclusionSpec(0.0, 0.0), layout="tabletop",
+                                     light_kinds=("directional", "point", "spot"), lights=(4, 4)), models)
+    try:
+        rng = np.random.default_rng(0)
+        target = type("Target", (), {})()
+        target.T = np.eye(4)
+        target.T[:3, 3] = [0.0, 0.0, 0.7]
+        targets = [target]
+        for _ in range(20):
+            Tw2c = tabletop.shell_camera(rng, np.zeros(3), (0.5, 1.0), 45.0)
+            scene._up = Tw2c[:3, 2].copy()
+            for light in scene._lights(rng, targets):
+                assert light.direction @ scene._up / np.linalg.norm(light.direction) < -0.15
+    finally:
+        scene.close()
