@@ -220,9 +220,22 @@ def method_notes(sub: pd.DataFrame, methods: list[str]) -> list[str]:
         return []
     out = []
     for m in methods:
-        texts = sorted({t for v in sub.loc[sub["method"] == m, "model_notes"].astype(str) for t in v.split("; ") if t})
+        texts = sorted({t for v in sub.loc[sub["method"] == m, "model_notes"].astype(str) for t in split_notes(v) if t})
         out += [f"{m}: {t}." for t in texts]
     return out
+
+
+def split_notes(text: str) -> list[str]:
+    """The ``"; "``-separated notes of a ``model_notes`` cell; a ``"; "`` inside brackets stays in its note."""
+    parts, depth, start = [], 0, 0
+    for i, ch in enumerate(text):
+        depth += ch in "(["
+        depth -= ch in ")]"
+        if depth == 0 and text.startswith("; ", i):
+            parts.append(text[start:i])
+            start = i + 2
+    parts.append(text[start:])
+    return [p for p in parts if p and p != "nan"]
 
 
 _TARGET_KEYS = ["object", "scene_id", "im_id", "gt_id"]

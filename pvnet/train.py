@@ -549,7 +549,7 @@ def run_deviations(opts: TrainOptions, profile: Profile) -> list[str]:
             and "epochs" not in opts.overrides and shared.steps and profile.steps
             and profile.steps != shared.steps):
         out.append(f"{profile.name} profile: {profile.steps:,} steps, where its other variants train "
-                   f"{shared.steps:,} (the same time budget; {opts.variant} computes fewer steps per second)")
+                   f"{shared.steps:,} (the same time budget: {opts.variant} computes fewer steps per second)")
     return out
 
 

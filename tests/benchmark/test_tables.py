@@ -121,3 +121,11 @@ def test_headline_csv_has_every_measured_cell_with_its_interval_and_seeds(tmp_pa
                    & (head["metric"] == "add")]
     md = (tmp_path / "out" / "tables" / "lmo-add.md").read_text()
     assert f"{cat_add['value'].item():.1f} [{cat_add['ci_low'].item():.1f}, {cat_add['ci_high'].item():.1f}]" in md
+
+
+def test_model_notes_split_at_semicolons_outside_brackets():
+    from pvbench.benchmark.tables import split_notes
+
+    assert split_notes("cpu profile: 6,000 steps (the same budget; fewer steps per second); no ImageNet weights") == [
+        "cpu profile: 6,000 steps (the same budget; fewer steps per second)", "no ImageNet weights"]
+    assert split_notes("") == [] and split_notes("nan") == []
