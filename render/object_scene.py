@@ -138,14 +138,18 @@ class ObjectScene:
         #: the texture sets of ``config.textures`` (empty: the primitives' vertex-colour patterns)
         self.textures = texture_bank(config.textures)
         prim = {}
+        #: model-frame vertices of every droppable node (the tabletop's physics uses their hulls)
+        self._vertices: dict[str, np.ndarray] = {target_key(i): models.mesh(i).vertices for i in models.infos}
         if self.textures:
             for key, verts, faces, uv, diameter in textured_primitive_meshes():
                 self.engine.add_textured_mesh(key, verts, faces, uv)
                 prim[key] = diameter
+                self._vertices[key] = verts
         else:
             for key, mesh in primitive_meshes():
                 self.engine.add_mesh(key, mesh, color_factor=True)
                 prim[key] = mesh.diameter
+                self._vertices[key] = mesh.vertices
         self.primitive_keys = prim
         #: a user's distractor meshes (``RenderConfig.distractor_dir``): key -> diameter
         self.distractor_keys = {}
@@ -155,12 +159,6 @@ class ObjectScene:
             self.engine.add_mesh(key, mesh, color_factor=mesh.colors is None)
             self.distractor_keys[key] = mesh.diameter
             distractor_vertices[key] = mesh.vertices
-        #: model-frame vertices of every droppable node (the tabletop's physics uses their hulls)
-        self._vertices: dict[str, np.ndarray] = {target_key(i): models.mesh(i).vertices for i in models.infos}
-        if self.textures:
-            self._vertices.update({key: verts for key, verts, _, _, _ in textured_primitive_meshes()})
-        else:
-            self._vertices.update({key: mesh.vertices for key, mesh in primitive_meshes()})
         self._vertices.update(distractor_vertices)
         self._hulls: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         if config.layout == "tabletop":
