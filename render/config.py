@@ -16,6 +16,12 @@ import numpy as np
 from pvbench.geometry.camera import LINEMOD_CAMERA, Camera
 from pvbench.occluders.occlusion import OcclusionSpec
 
+#: The object scene's rendering revision, part of its datasets' identity: a change
+#: of the renderer that changes the images of unchanged settings bumps it, so an
+#: older folder is not extended with images of another kind. 2: the primitives
+#: show their vertex-colour patterns under their tint (they rendered plain white).
+RENDER_REVISION = 2
+
 #: Split names and their index in the per-image seed.
 SPLITS = {"train": 0, "test": 1, "val": 2}
 
@@ -162,6 +168,8 @@ class RenderConfig:
                 del d[k]
             elif isinstance(d[k], tuple):
                 d[k] = list(d[k])
+        if self.scene == "object":
+            d["revision"] = RENDER_REVISION
         if tuple(self.distractors) == (0, 0) and self.distractor_dir is None:
             del d["distractors"], d["distractor_dir"]
         else:

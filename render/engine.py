@@ -200,11 +200,15 @@ class Engine:
         """
         pr = self._pr
         tm = mesh.to_trimesh()
-        material = None
+        # no material passed: from_trimesh drops the vertex colours of a mesh given
+        # one, and keeps a copy of it, so a tint set on ours would change nothing
+        pm = pr.Mesh.from_trimesh(tm, smooth=False)
         if color_factor:
-            material = pr.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], metallicFactor=0.0, roughnessFactor=0.8)
+            material = pm.primitives[0].material
+            material.baseColorFactor = np.ones(4)
+            material.metallicFactor, material.roughnessFactor = 0.0, 0.8
+            material.alphaMode = "OPAQUE"
             self._materials[key] = material
-        pm = pr.Mesh.from_trimesh(tm, material=material, smooth=False)
         pm.is_visible = False
         self._nodes[key] = self.scene.add(pm, pose=np.eye(4))
         self._corners[key] = bbox_corners(mesh.vertices)

@@ -61,3 +61,32 @@ def test_box_passes_equal_full_frame_passes(engine, case):
         inside[y0:y1, x0:x1] = True
         assert not (mask & ~inside).any(), "a covered pixel lies outside the screen box"
         assert (x1 - x0) * (y1 - y0) < mask.size  # the box is smaller than the frame
+
+
+def test_a_tinted_primitive_shows_its_tint_and_its_pattern():
+    """A primitive registered with ``color_factor`` renders its vertex-colour
+    pattern times the tint set per image (pyrender's ``from_trimesh`` given a
+    material drops vertex colours and copies the material, so the tint once
+    changed nothing and every primitive rendered white)."""
+    from pvbench.occluders.kinds import primitive_meshes
+    from pvbench.render.engine import Engine
+
+    key, mesh = next(iter(primitive_meshes()))
+    eng = Engine(LINEMOD_CAMERA, antialias=False)
+    try:
+        eng.add_mesh(key, mesh, color_factor=True)
+        eng.set_lights([], [1.0, 1.0, 1.0])  # ambient only: the pixel is the surface colour
+        eng.place(key, make_transform(np.eye(3), [0.0, 0.0, 0.4 + mesh.diameter]))
+        shots = {}
+        for name, tint in (("red", [0.9, 0.1, 0.1, 1.0]), ("blue", [0.1, 0.1, 0.9, 1.0])):
+            eng.set_tint(key, tint)
+            colour, _ = eng.render([key])
+            mask = eng.render_mask([key])
+            assert mask.sum() > 500
+            shots[name] = colour[mask].astype(np.float64)
+    finally:
+        eng.close()
+    red, blue = shots["red"].mean(0), shots["blue"].mean(0)
+    assert red[0] > 2 * red[2] and blue[2] > 2 * blue[0], (red, blue)
+    # the pattern: the vertex colours vary over the surface (a white mesh under ambient light would not)
+    assert shots["red"][:, 0].std() > 3.0
