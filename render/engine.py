@@ -58,6 +58,8 @@ from pvbench.render.calibration import sampling_offset
 #: Light kinds of :class:`Light`; at most :data:`MAX_LIGHTS_PER_KIND` of each per image (pyrender's limit).
 LIGHT_KINDS = ("directional", "point", "spot")
 MAX_LIGHTS_PER_KIND = 4
+#: Side of a shadow map, texels (pyrender's default: 2048).
+SHADOW_MAP_SIZE = 1024
 
 
 @dataclass
@@ -93,6 +95,12 @@ class Engine:
 
     def __init__(self, camera: Camera, max_lights: int = 3, antialias: bool = True, shadows: bool = False):
         import pyrender  # imported here: PYOPENGL_PLATFORM must be set first
+        import pyrender.light
+        import pyrender.renderer
+
+        # shadow maps of SHADOW_MAP_SIZE (pyrender's 2048 costs 4x the fill on a CPU rasteriser, for
+        # texels finer than the image's pixels: the shadow cameras are fitted to the shown models)
+        pyrender.light.SHADOW_TEX_SZ = pyrender.renderer.SHADOW_TEX_SZ = SHADOW_MAP_SIZE
 
         self._pr = pyrender
         if os.environ.get("PYOPENGL_PLATFORM") == "osmesa":
@@ -123,12 +131,12 @@ class Engine:
             self.scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=0.0), pose=np.eye(4))
             for _ in range(max_lights)
         ]
-        if shadows:  # no shadow pass for an unused light: the nodes join the scene per image
-            for node in self._lights:
-                self.scene.remove_node(node)
         #: light nodes per kind beyond the fixed directional ones, made on first use, in the scene while used
         self._pool: dict[str, list] = {kind: [] for kind in LIGHT_KINDS}
         self._in_scene: list = []
+        if shadows:  # no shadow pass for an unused light: the nodes join the scene per image
+            for node in self._lights:
+                self.scene.remove_node(node)
         self._default_material: dict[str, list[tuple[float, float]]] = {}
         self._nodes: dict[str, object] = {}
         self._materials: dict[str, object] = {}
@@ -310,12 +318,7 @@ class Engine:
                 continue
             pool = self._pool[L.kind]
             if used[L.kind] == len(pool):
-                if L.kind == "point":
-                    pool.append(pr.Node(light=pr.PointLight(color=np.ones(3), intensity=0.0), matrix=np.eye(4)))
-                elif L.kind == "spot":
-                    pool.append(pr.Node(light=pr.SpotLight(color=np.ones(3), intensity=0.0), matrix=np.eye(4)))
-                else:
-                    pool.append(pr.Node(light=pr.DirectionalLight(color=np.ones(3), intensity=0.0), matrix=np.eye(4)))
+                pool.append(self._light_node(L.kind))
             node = pool[used[L.kind]]
             used[L.kind] += 1
             node.light.color = np.asarray(L.color, dtype=np.float64)
@@ -331,6 +334,12 @@ class Engine:
             self.scene.add_node(node)
             self._in_scene.append(node)
             self.scene.set_pose(node, _light_pose(L.direction, L.position if L.kind != "directional" else None))
+
+    def _light_node(self, kind: str):
+        """A dark light node of ``kind``, not in the scene."""
+        pr = self._pr
+        make = {"point": pr.PointLight, "spot": pr.SpotLight, "directional": pr.DirectionalLight}[kind]
+        return pr.Node(light=make(color=np.ones(3), intensity=0.0), matrix=np.eye(4))
 
     def material(self, key: str) -> tuple[float, float]:
         """``(metallic, roughness)`` of node ``key``'s (first) material now."""
@@ -390,9 +399,16 @@ class Engine:
             radius *= 1.5
         return 0.5 * (lo + hi), radius
 
-    def render_depth(self, keys: list[str]) -> np.ndarray:
-        """Depth only (H, W) float32 metres of ``keys`` alone."""
+    def render_depth(self, keys: list[str], region: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """Depth only (H, W) float32 metres of ``keys`` alone.
+
+        ``region``: ``(x0, y0, x1, y1)`` (top-down rows, ends exclusive), the only pixels wanted
+        (when the engine confines its passes, :attr:`scissor`); zero elsewhere. Default: the
+        shown models' screen box.
+        """
         self._show_only(keys)
+        if region is not None and self.scissor:
+            self._inner._pvbench_region = tuple(int(v) for v in region)
         return self.renderer.render(self.scene, flags=self._pr.RenderFlags.DEPTH_ONLY)
 
     def render_mask(self, keys: list[str]) -> np.ndarray:
@@ -606,8 +622,10 @@ def _light_cam_matrices(self, scene, light_node, flags):
 
     pyrender fits them to the bounds of every mesh node, hidden ones included,
     which here spread over metres; a directional light's orthographic camera
-    then spends its 2048x2048 texels on empty space. Fitted to a sphere around
-    the shown models' boxes (``_pvbench_shadow_box``), a texel is about 0.1-0.5 mm.
+    then spends its texels on empty space. Fitted to a sphere around the shown
+    models' boxes (``_pvbench_shadow_box``), a texel of a 1024x1024 map
+    (:data:`SHADOW_MAP_SIZE`) is about 0.2-1 mm, finer than an image pixel at
+    the scenes' distances (1-2 mm at 0.5-1 m).
     """
     from pyrender import DirectionalLight, OrthographicCamera, PerspectiveCamera
 

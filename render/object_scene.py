@@ -81,6 +81,24 @@ def shift_mask(mask: np.ndarray, dx: int, dy: int) -> np.ndarray:
     return out
 
 
+def shifted_overlap(mask: np.ndarray, dx: int, dy: int, other: np.ndarray, box: tuple[int, int, int, int]) -> int:
+    """``(shift_mask(mask, dx, dy) & other).sum()``, counted in ``box`` = ``(x0, y0, x1, y1)``, a box that
+    holds every pixel of ``other``: the same count without shifting the whole frame."""
+    x0, y0, x1, y1 = box
+    H, W = mask.shape
+    ya, yb = max(y0, dy), min(y1, H + dy)
+    xa, xb = max(x0, dx), min(x1, W + dx)
+    if ya >= yb or xa >= xb:
+        return 0
+    return int(np.count_nonzero(mask[ya - dy:yb - dy, xa - dx:xb - dx] & other[ya:yb, xa:xb]))
+
+
+def mask_box(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """``(x0, y0, x1, y1)``, ends exclusive, of ``mask``'s pixels (all zero for an empty mask)."""
+    x, y, w, h = cv2.boundingRect(mask.astype(np.uint8))
+    return x, y, x + w, y + h
+
+
 def _grow(mask: np.ndarray, px: int) -> np.ndarray:
     """``mask`` dilated by a ``(2 px + 1)`` square."""
     if not mask.any():
@@ -367,7 +385,7 @@ class ObjectScene:
             hull, centre = self._hull(key)
             hulls.append(scale * hull)
             obj_id = ids[len(items)] if len(items) < len(ids) else None
-            items.append(tabletop.Dropped(key, scale, np.eye(4), 0.0, scale * centre, obj_id))
+            items.append(tabletop.Dropped(key, scale, np.eye(4), 0.0, scale * centre, obj_id, scale * hull))
         poses = tabletop.drop(rng, hulls, spread=len(ids))
         if isinstance(poses, str):
             return poses
@@ -400,10 +418,11 @@ class ObjectScene:
                 # every object on the table that has not been moved, the widest first (the likeliest to
                 # cover enough), its own occluders first among equals
                 order = sorted(extras, key=lambda o: (-round(o.radius, 2), o not in reserved[t.obj_id]))
+                sight = self._sight(t, Tw2c)  # what every slide aims at, until one succeeds
                 for o in order:
                     if o.key in used:
                         continue
-                    if self._slide(rng, t, by_id[t.obj_id], o, need, others, Tw2c, items):
+                    if self._slide(rng, t, by_id[t.obj_id], o, need, others, Tw2c, items, sight):
                         used.add(o.key)
                         return True
                 return False
@@ -436,7 +455,12 @@ class ObjectScene:
             if box is None:
                 return "a target out of view or overlapping another"
             boxes.append(box)
-        scene = eng.render_depth(keys)
+        # only the targets' pixels are compared: the scene's depth there (the table's box is the frame)
+        m = eng.BOX_MARGIN
+        region = (max(0, int(np.floor(min(b[0] for b in boxes))) - m), max(0, int(np.floor(min(b[1] for b in boxes))) - m),
+                  min(cam.width, int(np.ceil(max(b[2] for b in boxes))) + 1 + m),
+                  min(cam.height, int(np.ceil(max(b[3] for b in boxes))) + 1 + m))
+        scene = eng.render_depth(keys, region=region)
         targets = []
         for o, occ in zip(items[: len(ids)], occs):
             d = eng.render_depth([o.key])
@@ -452,8 +476,12 @@ class ObjectScene:
             targets.append(_Target(o.obj_id, T, occ, full, d, px_all, visible))
         return targets
 
+    def _sight(self, t: _Target, Tw2c: np.ndarray) -> tuple:
+        """``(aim, low point, box of the visible pixels)`` of ``t`` as it is now, seen by ``Tw2c``."""
+        return oc.aim_at(t), self._low_point(t, Tw2c), mask_box(t.visible)
+
     def _slide(self, rng: np.random.Generator, t: _Target, target, o, need: int, others: np.ndarray,
-               Tw2c: np.ndarray, items) -> bool:
+               Tw2c: np.ndarray, items, sight: tuple) -> bool:
         """Slide dropped object ``o`` over the table onto a line of sight to ``t`` until it hides ``need``
         more of its pixels; False (``o`` left where it fell) when no position does.
 
@@ -462,7 +490,7 @@ class ObjectScene:
         as a shorter object in front of another does).
         """
         eng, cam = self.engine, self.cam
-        aim = oc.aim_at(t)
+        aim, low, box = sight
         if aim is None:
             return False
         tol = aim.tol
@@ -475,7 +503,7 @@ class ObjectScene:
         perp = np.array([-u[1], u[0]])
         room = dist - (target.radius + o.radius + 0.005)  # the farthest o may stand without touching the target
         sign = 1.0 if rng.random() < 0.5 else -1.0
-        for A in (None, self._low_point(t, Tw2c)):
+        for A in (None, low):
             if A is None:  # the visible centroid's ray
                 (cu, cv) = aim.centre
                 ray = R_c2w @ np.array([(cu - cam.cx) / cam.fx, (cv - cam.cy) / cam.fy, 1.0])
@@ -490,7 +518,7 @@ class ObjectScene:
                 along = room
             if along < 0.05:
                 continue
-            if self._slide_at(t, o, need, others, Tw2c, items, X[:2], perp, sign, tol, target.radius):
+            if self._slide_at(t, o, need, others, Tw2c, items, X[:2], perp, sign, tol, target.radius, box):
                 return True
         eng.place(o.key, Tw2c @ o.T, o.scale)
         return False
@@ -508,8 +536,15 @@ class ObjectScene:
         return low.mean(axis=0)
 
     def _slide_at(self, t: _Target, o, need: int, others: np.ndarray, Tw2c: np.ndarray, items, X: np.ndarray,
-                  perp: np.ndarray, sign: float, tol: int, target_radius: float) -> bool:
-        """:meth:`_slide` from ground point ``X``: a bisection sideways on each side for the wanted cover."""
+                  perp: np.ndarray, sign: float, tol: int, target_radius: float,
+                  box: tuple[int, int, int, int]) -> bool:
+        """:meth:`_slide` from ground point ``X``: a bisection sideways on each side for the wanted cover.
+
+        Renders are spent only where they can succeed: ``o``'s projected convex hull (a bound of its
+        silhouette) first says whether it can cover enough at all; the bisection runs on the last
+        rendered silhouette shifted in the image (a small sideways move shifts it almost rigidly),
+        and a position is rendered only when ``o``'s footprint there meets no other object's.
+        """
         eng = self.engine
         c_o = o.centre_world()
 
@@ -523,47 +558,74 @@ class ObjectScene:
             sil = eng.render_mask([o.key])
             return sil, int((sil & t.visible).sum())
 
+        if o.hull is not None and self._hull_cover(o.hull, Tw2c @ pose(0.0), t.visible, box) < need - 2 * tol:
+            return False
         sil0, covered0 = cover(0.0)
         if covered0 < need - tol:
             return False
-        # a small sideways move shifts the silhouette almost rigidly in the image: search with the
-        # rendered silhouette shifted (numpy), then render where it lands (and correct, at most twice)
         cam = self.cam
         centre = Tw2c[:3, :3] @ np.array([*X, c_o[2]]) + Tw2c[:3, 3]
         side_c = Tw2c[:3, :3] @ np.array([*(X + 0.01 * perp), c_o[2]]) + Tw2c[:3, 3]
         J = 100.0 * (np.array([cam.fx * side_c[0] / side_c[2] - cam.fx * centre[0] / centre[2],
                                cam.fy * side_c[1] / side_c[2] - cam.fy * centre[1] / centre[2]]))  # px per metre
 
-        def predicted(lateral: float) -> int:
-            dx, dy = (int(round(v)) for v in lateral * J)
-            return int((shift_mask(sil0, dx, dy) & t.visible).sum())
+        def clear(lateral: float) -> bool:
+            return tabletop.clear_of(items, o, X + lateral * perp)
 
         for side in (sign, -sign):  # a bisection on each side of the sight line
             lo, hi = 0.0, target_radius + o.radius + 0.05
-            lateral, sil, covered = 0.0, sil0, covered0
-            for _ in range(3):  # rendered checks
+            lateral, sil, covered = 0.0, sil0, covered0  # the last rendered position
+            for _ in range(4):  # rendered checks
                 if abs(covered - need) <= tol:
                     break
                 if covered > need:
                     lo = lateral
                 else:
                     hi = lateral
+                base, base_sil = lateral, sil
+
+                def predicted(lat: float) -> int:
+                    dx, dy = (int(round(v)) for v in side * (lat - base) * J)
+                    return shifted_overlap(base_sil, dx, dy, t.visible, box)
+
                 a, b = lo, hi
                 for _ in range(14):  # on the shifted silhouette
                     mid = 0.5 * (a + b)
-                    c = predicted(side * mid)
+                    c = predicted(mid)
                     if abs(c - need) <= tol // 2:
                         break
                     a, b = (mid, b) if c > need else (a, mid)
                 lateral = mid
+                if not clear(side * lateral):  # o would stand on another object: no render
+                    break
                 sil, covered = cover(side * lateral)
-            xy = X + side * lateral * perp
-            if abs(covered - need) <= tol and not (sil & others).any() and tabletop.clear_of(items, o, xy):
+            if abs(covered - need) <= tol and clear(side * lateral) and not (sil & others).any():
                 o.T = pose(side * lateral)
                 eng.place(o.key, Tw2c @ o.T, o.scale)
                 t.visible &= ~sil
                 return True
         return False
+
+    def _hull_cover(self, hull: np.ndarray, T: np.ndarray, visible: np.ndarray,
+                    box: tuple[int, int, int, int] | None = None) -> int:
+        """Pixels of ``visible`` inside the projection of ``hull`` (model frame) posed at ``T``: at least
+        what the mesh's silhouette there covers (everything, when part of it is behind the camera).
+        ``box``: one that holds every pixel of ``visible`` (:func:`mask_box`; default: computed)."""
+        P = hull @ T[:3, :3].T + T[:3, 3]
+        if P[:, 2].min() <= 1e-3:
+            return int(visible.sum())
+        cam = self.cam
+        uv = np.stack([cam.fx * P[:, 0] / P[:, 2] + cam.cx, cam.fy * P[:, 1] / P[:, 2] + cam.cy], axis=1)
+        if np.any(uv.max(axis=0) < 0) or uv[:, 0].min() >= cam.width or uv[:, 1].min() >= cam.height:
+            return 0
+        x0, y0, x1, y1 = box if box is not None else mask_box(visible)
+        if x1 <= x0 or y1 <= y0:
+            return 0
+        poly = cv2.convexHull((np.clip(np.round(uv), -4 * cam.width, 4 * cam.width) - [x0, y0]).astype(np.int32))
+        fill = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.fillConvexPoly(fill, poly, 1)
+        cv2.polylines(fill, [poly], True, 1)  # its border pixels too: a bound, not an estimate
+        return int(np.count_nonzero(fill.view(bool) & visible[y0:y1, x0:x1]))
 
     def _dress(self, rng: np.random.Generator, key: str) -> None:
         """A random texture set of ``config.textures`` on a primitive (nothing for other nodes, or without sets)."""

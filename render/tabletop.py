@@ -66,6 +66,7 @@ class Dropped:
     radius: float
     centre: np.ndarray  # (3,) model-frame bounding-box centre, scaled
     obj_id: int | None = None
+    hull: np.ndarray | None = None  # (N, 3) model-frame convex hull vertices, scaled
 
     def centre_world(self) -> np.ndarray:
         return self.T[:3, :3] @ self.centre + self.T[:3, 3]
@@ -187,10 +188,15 @@ def camera_centre(T_w2c: np.ndarray) -> np.ndarray:
 
 def clear_of(items: list[Dropped], moving: Dropped, xy: np.ndarray, margin: float = 0.005) -> bool:
     """``moving``'s footprint at ground point ``xy`` overlaps no other object's."""
-    for o in items:
-        if o is moving:
-            continue
-        c = o.centre_world()
-        if np.hypot(*(c[:2] - xy)) < o.radius + moving.radius + margin:
-            return False
-    return True
+    return bool(clear_along(items, moving, np.asarray(xy, np.float64)[None], margin)[0])
+
+
+def clear_along(items: list[Dropped], moving: Dropped, xys: np.ndarray, margin: float = 0.005) -> np.ndarray:
+    """:func:`clear_of` at each of the ground points ``xys`` (M, 2): (M,) bool."""
+    others = [o for o in items if o is not moving]
+    if not others:
+        return np.ones(len(xys), bool)
+    C = np.array([o.centre_world()[:2] for o in others])
+    R = np.array([o.radius for o in others]) + moving.radius + margin
+    d = np.linalg.norm(xys[:, None, :] - C[None], axis=2)
+    return ~(d < R[None]).any(axis=1)

@@ -99,3 +99,91 @@ def test_tabletop_lights_shine_down_onto_the_table(models):
                 assert light.direction @ scene._up / np.linalg.norm(light.direction) < -0.15
     finally:
         scene.close()
+
+
+def test_clearance_along_a_line_matches_the_pointwise_test():
+    rng = np.random.default_rng(3)
+    items = [tabletop.Dropped(f"k{i}", 1.0, np.eye(4), float(rng.uniform(0.02, 0.06)), np.zeros(3)) for i in range(5)]
+    for o in items:
+        o.T[:2, 3] = rng.uniform(-0.3, 0.3, 2)
+    moving = items[2]
+    xys = rng.uniform(-0.4, 0.4, (200, 2))
+    along = tabletop.clear_along(items, moving, xys)
+    for xy, ok in zip(xys, along):
+        expected = all(np.hypot(*(o.T[:2, 3] - xy)) >= o.radius + moving.radius + 0.005
+                       for o in items if o is not moving)
+        assert ok == expected
+    assert along.any() and not along.all()
+
+
+def test_the_projected_hull_bounds_what_a_silhouette_can_cover(models):
+    """The occluder search skips an occluder whose projected convex hull covers too little: that
+    count is never below what its rendered silhouette covers (non-convex meshes included)."""
+    from pvbench.geometry.rotations import random_view_rotation
+    from pvbench.geometry.transforms import make_transform
+    from pvbench.occluders.occlusion import OcclusionSpec
+    from pvbench.render.config import RenderConfig
+    from pvbench.render.object_scene import ObjectScene, target_key
+
+    scene = ObjectScene(RenderConfig(objects=("duck",), occlusion=OcclusionSpec(0.0, 0.0), layout="tabletop"), models)
+    try:
+        rng = np.random.default_rng(1)
+        keys = [target_key(1), target_key(9), *list(scene.primitive_keys)[:3]]
+        H, W = scene.cam.height, scene.cam.width
+        checked = 0
+        for key in keys:
+            hull, _ = scene._hull(key)
+            for _ in range(4):
+                T = make_transform(random_view_rotation(rng, upper_hemisphere=False),
+                                   [rng.uniform(-0.1, 0.1), rng.uniform(-0.08, 0.08), rng.uniform(0.4, 0.8)])
+                visible = np.zeros((H, W), bool)  # a random window of "target" pixels
+                x0, y0 = rng.integers(0, W // 2), rng.integers(0, H // 2)
+                visible[y0:y0 + H // 2, x0:x0 + W // 2] = True
+                scene.engine.hide_all()
+                scene.engine.place(key, T)
+                sil = scene.engine.render_mask([key])
+                covered = int((sil & visible).sum())
+                bound = scene._hull_cover(hull, T, visible)
+                assert bound >= covered, (key, bound, covered)
+                checked += covered > 0
+        assert checked >= 10
+    finally:
+        scene.close()
+
+
+def test_a_depth_pass_confined_to_a_region_equals_the_full_frame_there(models):
+    from pvbench.geometry.camera import LINEMOD_CAMERA
+    from pvbench.geometry.transforms import make_transform
+    from pvbench.render.engine import Engine
+
+    eng = Engine(LINEMOD_CAMERA, antialias=False)
+    try:
+        eng.add_mesh("a", models.mesh(1))
+        eng.add_mesh("b", models.mesh(9))
+        eng.place("a", make_transform(np.eye(3), [-0.05, 0.0, 0.6]))
+        eng.place("b", make_transform(np.eye(3), [0.06, 0.02, 0.7]))
+        full = eng.render_depth(["a", "b"])
+        region = (250, 150, 330, 300)
+        part = eng.render_depth(["a", "b"], region=region)
+        x0, y0, x1, y1 = region
+        assert np.array_equal(part[y0:y1, x0:x1], full[y0:y1, x0:x1]) and full[y0:y1, x0:x1].any()
+        outside = np.ones(full.shape, bool)
+        outside[y0:y1, x0:x1] = False
+        assert not part[outside].any()
+    finally:
+        eng.close()
+
+
+def test_the_shifted_overlap_counts_what_the_shifted_mask_covers():
+    from pvbench.render.object_scene import mask_box, shift_mask, shifted_overlap
+
+    rng = np.random.default_rng(5)
+    for _ in range(60):
+        mask = rng.random((48, 64)) < 0.3
+        other = np.zeros((48, 64), bool)
+        y0, x0 = rng.integers(0, 40), rng.integers(0, 56)
+        other[y0:y0 + rng.integers(1, 20), x0:x0 + rng.integers(1, 20)] = rng.random() < 2  # a block
+        other &= rng.random(other.shape) < 0.8
+        dx, dy = (int(v) for v in rng.integers(-70, 70, 2))
+        assert shifted_overlap(mask, dx, dy, other, mask_box(other)) == int((shift_mask(mask, dx, dy) & other).sum())
+    assert mask_box(np.zeros((4, 4), bool)) == (0, 0, 0, 0)
