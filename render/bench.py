@@ -73,12 +73,21 @@ class RenderBenchOptions:
     randomise: bool = False
 
 
-#: ``--randomise``: every randomisation of the object scene on (what ``pvbench render`` would get from
-#: ``--lights 1:4 --light-kinds all --shadows --ambient environment --materials random --textures procedural
-#: --effects all --distractor-count 3:6``)
-RANDOMISED = {"lights": (1, 4), "light_kinds": ("directional", "point", "spot"), "shadows": True,
-              "ambient": "environment", "metallic": (0.0, 0.5), "roughness": (0.05, 1.0), "textures": "procedural",
-              "effects": ("defocus", "motion", "exposure", "noise", "white-balance", "jpeg"), "distractors": (3, 6)}
+#: The RenderConfig fields that ``pvbench render --randomise`` sets.
+RANDOMISED_FIELDS = ("lights", "light_kinds", "shadows", "ambient", "metallic", "roughness", "textures", "effects",
+                     "distractors")
+
+
+def randomised_fields() -> dict:
+    """The settings of ``pvbench render --randomise`` (its preset, parsed by the command itself)."""
+    import argparse
+
+    from pvbench.commands.render import add_arguments, build_config
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    cfg = build_config(parser.parse_args(["--objects", "duck", "--randomise"]))
+    return {k: getattr(cfg, k) for k in RANDOMISED_FIELDS}
 
 
 def bench_config(scene: str = "object", env: str = "land", antialias: str = "msaa", layout: str = "floating",
@@ -86,7 +95,7 @@ def bench_config(scene: str = "object", env: str = "land", antialias: str = "msa
     from pvbench.occluders.occlusion import OcclusionSpec
     from pvbench.render.config import RenderConfig
 
-    extra = dict(RANDOMISED) if randomise else {}
+    extra = randomised_fields() if randomise else {}
     if layout == "tabletop":
         extra.setdefault("distractors", (3, 6))
         extra["occluder_kinds"] = ("objects", "primitives")

@@ -290,7 +290,6 @@ class Engine:
         those, take nodes that are in the scene only while used. At most
         :data:`MAX_LIGHTS_PER_KIND` of each kind.
         """
-        pr = self._pr
         counts = {kind: sum(L.kind == kind for L in lights) for kind in LIGHT_KINDS}
         unknown = sorted({L.kind for L in lights} - set(LIGHT_KINDS))
         if unknown or max(counts.values(), default=0) > MAX_LIGHTS_PER_KIND:

@@ -55,8 +55,9 @@ def _render_arguments(parser: argparse.ArgumentParser) -> None:
                         help="object scene layout to time; other than floating, the plain floating scene is "
                              "timed too and the ratio reported")
     parser.add_argument("--randomise", action="store_true",
-                        help="every randomisation on (lights of every kind with shadows, environment ambient, "
-                             "random materials, procedural textures, camera effects, 3-6 distractors)")
+                        help="every randomisation on, as `pvbench render --randomise` (lights of every kind with "
+                             "shadows, environment ambient, random materials, procedural textures, camera effects, "
+                             "3-6 distractors)")
     parser.add_argument("--repeats", type=int, default=3,
                         help="with --executor ray: alternating runs per mode, medians reported (3)")
 

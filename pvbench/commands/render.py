@@ -72,28 +72,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="largest share of a target's silhouette that may lie outside the image (0: none); "
                         "the pixels beyond the border count towards its occlusion, as in BOP, so --occlusion's "
                         "maximum bounds the truncation too")
+    p.add_argument("--randomise", action="store_true",
+                   help="every randomisation on (object scene), BlenderProc-like: " + randomise_help()
+                        + "; any of those flags given as well overrides its part")
     p.add_argument("--layout", default="floating", choices=["floating", "tabletop"],
                    help="floating: objects in the air before a background (default); tabletop: targets, "
                         "distractors and occluders dropped onto a textured plane with MuJoCo physics, cameras on "
                         "a shell around them (object scene)")
     p.add_argument("--distractor-count", default=None, metavar="N|MIN:MAX",
                    help="unlabelled objects per image (object scene): other objects of the set, tinted primitives "
-                        "and --distractors meshes, each clear of every target (0; tabletop: 3:6, on the table)")
+                        "and --distractors meshes, each clear of every target (0; tabletop or --randomise: 3:6)")
     p.add_argument("--distractors", type=Path, metavar="DIR",
                    help="a folder of your own meshes (PLY, OBJ, STL, ...) to add to the distractors")
-    p.add_argument("--effects", default="none", metavar="LIST",
+    p.add_argument("--effects", default=None, metavar="LIST",
                    help="camera effects after the labels: all, none (default) or some of defocus, motion, exposure, "
                         "noise, white-balance, jpeg; each applied to half of the images, strengths drawn per image")
-    p.add_argument("--lights", default="1:3", metavar="N|MIN:MAX",
+    p.add_argument("--lights", default=None, metavar="N|MIN:MAX",
                    help=f"lights per image, at most {MAX_LIGHTS} (1:3; object scene)")
-    p.add_argument("--light-kinds", default="directional", metavar="LIST",
+    p.add_argument("--light-kinds", default=None, metavar="LIST",
                    help="kinds each light is drawn from: directional (default), point, spot, or all; point and spot "
                         "lights sit 0.4-1.5 m from a target on the camera's side (object scene)")
-    p.add_argument("--shadows", action="store_true",
+    p.add_argument("--shadows", action=argparse.BooleanOptionalAction, default=None,
                    help="directional and spot lights cast shadows (shadow maps; point lights cast none)")
-    p.add_argument("--ambient", default="flat", choices=["flat", "environment"],
+    p.add_argument("--ambient", default=None, choices=["flat", "environment"],
                    help="flat: grey ambient light (default); environment: tinted by the background's mean colour")
-    p.add_argument("--materials", default="fixed", metavar="SPEC",
+    p.add_argument("--materials", default=None, metavar="SPEC",
                    help="fixed: each mesh's own material (default); random: metallic 0:0.5 and roughness 0.05:1 per "
                         "object and image; or ranges, e.g. metallic=0:0.3,roughness=0.2:1")
     p.add_argument("--textures", metavar="procedural|DIR",
@@ -155,6 +158,32 @@ def _range(text: str, name: str, cast=float) -> tuple:
     return vals[0], vals[-1]
 
 
+#: ``--randomise``: every randomisation on, as the flags' values (``pvbench bench render --randomise``
+#: renders the same); a flag given beside it keeps its own value.
+RANDOMISE = {"lights": "1:4", "light_kinds": "all", "shadows": True, "ambient": "environment",
+             "materials": "random", "textures": "procedural", "effects": "all", "distractor_count": "3:6"}
+#: The flags' own defaults, without ``--randomise``.
+PLAIN = {"lights": "1:3", "light_kinds": "directional", "shadows": False, "ambient": "flat", "materials": "fixed",
+         "textures": None, "effects": "none"}
+
+
+def randomise_help() -> str:
+    return " ".join(f"--{k.replace('_', '-')}" + ("" if v is True else f" {v}") for k, v in RANDOMISE.items())
+
+
+def apply_presets(args: argparse.Namespace) -> None:
+    """Fill the flags not given: from :data:`RANDOMISE` with ``--randomise``, else their defaults."""
+    randomise = getattr(args, "randomise", False)
+    if randomise and args.scene != "object":
+        raise PvbenchError("--randomise: the object scene's randomisations; the robot scene lights its "
+                           "environment itself")
+    for key, plain in PLAIN.items():
+        if getattr(args, key, None) is None:
+            setattr(args, key, RANDOMISE[key] if randomise else plain)
+    if args.distractor_count is None and randomise:
+        args.distractor_count = RANDOMISE["distractor_count"]
+
+
 def build_config(args: argparse.Namespace):
     """A :class:`~pvbench.render.config.RenderConfig` from the parsed flags."""
     from pvbench.geometry.camera import LINEMOD_CAMERA, parse_intrinsics, parse_size
@@ -162,6 +191,7 @@ def build_config(args: argparse.Namespace):
     from pvbench.render.config import RenderConfig
     from pvbench.render.effects import parse_effects
 
+    apply_presets(args)
     w, h = parse_size(args.size)
     if args.camera:
         camera = parse_intrinsics(args.camera, w, h)

@@ -187,3 +187,33 @@ def test_the_shifted_overlap_counts_what_the_shifted_mask_covers():
         dx, dy = (int(v) for v in rng.integers(-70, 70, 2))
         assert shifted_overlap(mask, dx, dy, other, mask_box(other)) == int((shift_mask(mask, dx, dy) & other).sum())
     assert mask_box(np.zeros((4, 4), bool)) == (0, 0, 0, 0)
+
+
+def test_randomise_turns_every_randomisation_on_and_a_flag_beside_it_wins(tmp_path, capsys):
+    import argparse
+
+    from pvbench.commands.render import add_arguments, build_config
+    from pvbench.render.bench import bench_config
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+
+    def config(*flags):
+        return build_config(parser.parse_args(["--objects", "duck", *flags]))
+
+    plain, rnd = config(), config("--randomise")
+    assert (plain.lights, plain.shadows, plain.ambient, plain.textures, plain.effects, plain.distractors) == (
+        (1, 3), False, "flat", None, (), (0, 0))
+    assert rnd.lights == (1, 4) and set(rnd.light_kinds) == {"directional", "point", "spot"}
+    assert rnd.shadows and rnd.ambient == "environment" and rnd.textures == "procedural"
+    assert rnd.metallic == (0.0, 0.5) and rnd.roughness == (0.05, 1.0)
+    assert len(rnd.effects) == 6 and rnd.distractors == (3, 6)
+    over = config("--randomise", "--no-shadows", "--lights", "2", "--effects", "jpeg", "--distractor-count", "1")
+    assert not over.shadows and over.lights == (2, 2) and over.effects == ("jpeg",) and over.distractors == (1, 1)
+    assert over.textures == "procedural"  # what is not overridden stays randomised
+    # the bench times what the command renders
+    bench = bench_config(layout="tabletop", randomise=True)
+    for key in ("lights", "light_kinds", "shadows", "ambient", "metallic", "roughness", "textures", "effects"):
+        assert getattr(bench, key) == getattr(rnd, key), key
+    assert main(["render", "--scene", "robot", "--randomise", "--out", str(tmp_path / "r")]) == 2
+    assert "--randomise" in capsys.readouterr().err and not (tmp_path / "r").exists()
