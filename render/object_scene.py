@@ -455,12 +455,8 @@ class ObjectScene:
             if box is None:
                 return "a target out of view or overlapping another"
             boxes.append(box)
-        # only the targets' pixels are compared: the scene's depth there (the table's box is the frame)
-        m = eng.BOX_MARGIN
-        region = (max(0, int(np.floor(min(b[0] for b in boxes))) - m), max(0, int(np.floor(min(b[1] for b in boxes))) - m),
-                  min(cam.width, int(np.ceil(max(b[2] for b in boxes))) + 1 + m),
-                  min(cam.height, int(np.ceil(max(b[3] for b in boxes))) + 1 + m))
-        scene = eng.render_depth(keys, region=region)
+        # only the targets' pixels are compared: the scene's depth in their screen box (the table's is the frame)
+        scene = eng.render_depth(keys, region=eng.screen_box([o.key for o in items[: len(ids)]]))
         targets = []
         for o, occ in zip(items[: len(ids)], occs):
             d = eng.render_depth([o.key])

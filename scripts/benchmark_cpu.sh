@@ -11,7 +11,7 @@
 #   bash scripts/benchmark_cpu.sh                       # everything (several hours on 2 cores)
 #   PARTS=duck:0 bash scripts/benchmark_cpu.sh          # one part: duck, seed 0 (about an hour)
 #   PARTS=duck:1,duck:2,cat:0 bash scripts/benchmark_cpu.sh
-#   PROFILE=tiny TRAIN_COUNT=24 TEST_COUNT=4 VC_STEPS=20 PVBENCH_WORKSPACE=/tmp/b bash scripts/benchmark_cpu.sh
+#   PROFILE=tiny TRAIN_COUNT=24 TEST_COUNT=4 VC_STEPS=20 STEPS=40 PVBENCH_WORKSPACE=/tmp/b bash scripts/benchmark_cpu.sh
 #                                                       # a smoke run of the script (minutes)
 #   VARIANTS=cos-pvnet PARTS=duck:0,duck:1 bash scripts/benchmark_cpu.sh
 #                                                       # (re)train and re-score only these models; the
@@ -30,6 +30,7 @@ PARTS=${PARTS:-duck:0,duck:1,duck:2,cat:0}
 TRAIN_COUNT=${TRAIN_COUNT:-1600}
 TEST_COUNT=${TEST_COUNT:-60}
 VC_STEPS=${VC_STEPS:-1500}
+STEPS=${STEPS:-}          # pvnet's and cos-pvnet's steps; empty: the profile's own (a smoke run sets fewer)
 PROFILE=${PROFILE:-cpu}   # tiny: a smoke run of the script itself
 ALL_VARIANTS="pvnet,pvnet-vc,pvnet+vc-head,cos-pvnet"
 VARIANTS=${VARIANTS:-$ALL_VARIANTS}
@@ -61,7 +62,7 @@ for part in ${PARTS//,/ }; do
   # the last-layer models start from pvnet: it is trained (or found finished) whenever one of them is wanted
   if wanted pvnet || wanted pvnet-vc || wanted pvnet+vc-head; then
     log "$obj seed $seed: pvnet"
-    train "$MODELS/pvnet-$obj-$PROFILE$sfx" --variant pvnet "${common[@]}"
+    train "$MODELS/pvnet-$obj-$PROFILE$sfx" --variant pvnet "${common[@]}" ${STEPS:+--steps "$STEPS"}
   fi
   if wanted pvnet-vc; then
     log "$obj seed $seed: pvnet-vc (last layer of that pvnet, $VC_STEPS steps)"
@@ -75,7 +76,7 @@ for part in ${PARTS//,/ }; do
   fi
   if wanted cos-pvnet; then
     log "$obj seed $seed: cos-pvnet"
-    train "$MODELS/cos-pvnet-$obj-$PROFILE$sfx" --variant cos-pvnet "${common[@]}"
+    train "$MODELS/cos-pvnet-$obj-$PROFILE$sfx" --variant cos-pvnet "${common[@]}" ${STEPS:+--steps "$STEPS"}
   fi
   log "$obj seed $seed: evaluate $VARIANTS on every protocol ($TEST_COUNT images each; other rows kept)"
   names=""

@@ -21,7 +21,7 @@ METHODS = {"oracle", "pvnet", "pvnet-vc", "pvnet-vc/plain", "pvnet+vc-head", "co
 
 
 def _run(ws: Path, rc: int = 0, **extra: str) -> str:
-    env = dict(os.environ, PROFILE="tiny", TRAIN_COUNT="16", TEST_COUNT="2", VC_STEPS="10", PARTS="duck:0",
+    env = dict(os.environ, PROFILE="tiny", TRAIN_COUNT="16", TEST_COUNT="2", VC_STEPS="10", STEPS="40", PARTS="duck:0",
                PVBENCH_WORKSPACE=str(ws), VENV=str(VENV), **extra)
     proc = subprocess.run(["bash", str(ROOT / "scripts" / "benchmark_cpu.sh")], capture_output=True, text=True,
                           env=env, timeout=1200)
