@@ -131,12 +131,12 @@ class Engine:
             self.scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=0.0), pose=np.eye(4))
             for _ in range(max_lights)
         ]
-        #: light nodes per kind beyond the fixed directional ones, made on first use, in the scene while used
-        self._pool: dict[str, list] = {kind: [] for kind in LIGHT_KINDS}
-        self._in_scene: list = []
         if shadows:  # no shadow pass for an unused light: the nodes join the scene per image
             for node in self._lights:
                 self.scene.remove_node(node)
+        #: light nodes per kind beyond the fixed directional ones, made on first use, in the scene while used
+        self._pool: dict[str, list] = {kind: [] for kind in LIGHT_KINDS}
+        self._in_scene: list = []
         self._default_material: dict[str, list[tuple[float, float]]] = {}
         self._nodes: dict[str, object] = {}
         self._materials: dict[str, object] = {}

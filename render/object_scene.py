@@ -43,6 +43,7 @@ from pvbench.dataset.labels import Sample
 from pvbench.dataset.models import ModelSet
 from pvbench.errors import PvbenchError
 from pvbench.geometry.bbox import bbox_corners
+from pvbench.geometry.camera import project_points
 from pvbench.geometry.rotations import random_view_rotation
 from pvbench.geometry.transforms import make_transform
 from pvbench.occluders.kinds import (
@@ -607,11 +608,10 @@ class ObjectScene:
         """Pixels of ``visible`` inside the projection of ``hull`` (model frame) posed at ``T``: at least
         what the mesh's silhouette there covers (everything, when part of it is behind the camera).
         ``box``: one that holds every pixel of ``visible`` (:func:`mask_box`; default: computed)."""
-        P = hull @ T[:3, :3].T + T[:3, 3]
-        if P[:, 2].min() <= 1e-3:
+        if (hull @ T[2, :3] + T[2, 3]).min() <= 1e-3:
             return int(visible.sum())
         cam = self.cam
-        uv = np.stack([cam.fx * P[:, 0] / P[:, 2] + cam.cx, cam.fy * P[:, 1] / P[:, 2] + cam.cy], axis=1)
+        uv = project_points(cam.K, T, hull)
         if np.any(uv.max(axis=0) < 0) or uv[:, 0].min() >= cam.width or uv[:, 1].min() >= cam.height:
             return 0
         x0, y0, x1, y1 = box if box is not None else mask_box(visible)
