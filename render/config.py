@@ -15,6 +15,7 @@ import numpy as np
 
 from pvbench.geometry.camera import LINEMOD_CAMERA, Camera
 from pvbench.occluders.occlusion import OcclusionSpec
+from pvbench.render.engine import SHADOW_FILTER
 
 #: The object scene's rendering revision, part of its datasets' identity: a change
 #: of the renderer that changes the images of unchanged settings bumps it, so an
@@ -168,6 +169,8 @@ class RenderConfig:
                 del d[k]
             elif isinstance(d[k], tuple):
                 d[k] = list(d[k])
+        if self.shadows:  # how shadow maps are filtered changes shadowed images only
+            d["shadow_filter"] = SHADOW_FILTER
         if self.scene == "object":
             d["revision"] = RENDER_REVISION
         if tuple(self.distractors) == (0, 0) and self.distractor_dir is None:

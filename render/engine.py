@@ -44,6 +44,8 @@ from __future__ import annotations
 import atexit
 import ctypes
 import os
+import shutil
+import tempfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,6 +62,16 @@ LIGHT_KINDS = ("directional", "point", "spot")
 MAX_LIGHTS_PER_KIND = 4
 #: Side of a shadow map, texels (pyrender's default: 2048).
 SHADOW_MAP_SIZE = 1024
+#: How a fragment reads a shadow map: ``"bilinear"``, one depth comparison with each of the 4 nearest
+#: texels, bilinearly weighted (percentage-closer filtering over 2x2 texels, as a GPU's shadow sampler
+#: does). pyrender averages 3x3 such lookups (36 comparisons per light and fragment), which on a CPU
+#: rasteriser doubles the colour pass of a shadowed scene (docs/rendering.md). Part of a shadowed
+#: dataset's identity.
+SHADOW_FILTER = "bilinear"
+#: pyrender's (pinned) 3x3 filter call in ``shaders/mesh.frag``, and what replaces it.
+_PCF_CALL = "float shadow = PCF(shadow_map, textureSize(shadow_map, 0), light_coords.xy, compare);"
+_BILINEAR_CALL = ("float shadow = texture2DShadowLerp(shadow_map, textureSize(shadow_map, 0), "
+                  "light_coords.xy, compare);")
 
 
 @dataclass
@@ -117,6 +129,10 @@ class Engine:
         inner._configure_shadow_mapping_viewport = _configure_shadow_viewport.__get__(inner)
         inner._get_light_cam_matrices = _light_cam_matrices.__get__(inner)
         self.shadows = shadows
+        self._shader_dir = None
+        if shadows:  # pyrender's shaders with the one-lookup shadow filter, in a folder of this engine's
+            self._shader_dir = _bilinear_shadow_shaders(os.path.join(os.path.dirname(pyrender.__file__), "shaders"))
+            inner._program_cache = type(inner._program_cache)(shader_dir=self._shader_dir)
         #: nodes that receive shadows but do not bound the shadow cameras (a support plane metres wide)
         self.shadow_receivers: set[str] = set()
         self._inner = inner
@@ -474,6 +490,8 @@ class Engine:
             self.renderer.delete()
         except Exception:  # the display may already be gone at exit
             pass
+        if self._shader_dir is not None:
+            shutil.rmtree(self._shader_dir, ignore_errors=True)
 
 
 def _configure_viewport(self, flags) -> None:
@@ -605,6 +623,28 @@ def _at_z1() -> np.ndarray:
     T = np.eye(4)
     T[2, 3] = 1.0
     return opencv_to_opengl_pose(T)
+
+
+def _bilinear_shadow_shaders(source: str) -> str:
+    """A temporary copy of pyrender's shader folder ``source`` whose mesh shader filters each shadow
+    map with one bilinear 2x2 lookup (:data:`SHADOW_FILTER`); returns its path."""
+    frag = os.path.join(source, "mesh.frag")
+    with open(frag) as f:
+        text = f.read()
+    if text.count(_PCF_CALL) != 1:
+        raise PvbenchError(f"{frag}: expected pyrender's shadow filter call {_PCF_CALL!r} once; this pyrender "
+                           "is not the pinned one (pyproject.toml), whose shader pvbench patches")
+    out = tempfile.mkdtemp(prefix="pvbench-shaders-")
+    try:
+        for name in os.listdir(source):
+            if os.path.isfile(os.path.join(source, name)):
+                shutil.copyfile(os.path.join(source, name), os.path.join(out, name))
+        with open(os.path.join(out, "mesh.frag"), "w") as f:
+            f.write(text.replace(_PCF_CALL, _BILINEAR_CALL))
+    except OSError:
+        shutil.rmtree(out, ignore_errors=True)
+        raise
+    return out
 
 
 def _configure_shadow_viewport(self, light, flags) -> None:

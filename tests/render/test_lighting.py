@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -58,6 +59,32 @@ def test_a_shadow_darkens_the_target_and_nothing_brightens(engine):
     assert diff.max() <= 1  # a shadow only takes light away
     darker = (diff.min(axis=2) < -10).sum()
     assert darker > 100, darker  # the cat's shadow on the duck, and self-shadows
+
+
+def test_shadow_maps_are_read_with_one_bilinear_lookup(engine, tmp_path):
+    """The engine's mesh shader compares with the 4 nearest texels once (pyrender: 3x3 such lookups), from
+    a patched copy of every one of pyrender's shaders."""
+    import pyrender
+
+    from pvbench.render import engine as E
+
+    folder = engine._inner._program_cache.shader_dir
+    with open(os.path.join(folder, "mesh.frag")) as f:
+        frag = f.read()
+    assert E._BILINEAR_CALL in frag and E._PCF_CALL not in frag
+    source = os.path.join(os.path.dirname(pyrender.__file__), "shaders")
+    assert sorted(os.listdir(folder)) == sorted(os.listdir(source))
+    with open(os.path.join(source, "mesh.vert")) as a, open(os.path.join(folder, "mesh.vert")) as b:
+        assert a.read() == b.read()
+
+
+def test_an_unknown_pyrender_shader_is_a_clear_error(tmp_path):
+    from pvbench.errors import PvbenchError
+    from pvbench.render import engine as E
+
+    (tmp_path / "mesh.frag").write_text("void main() {}\n")
+    with pytest.raises(PvbenchError, match="mesh.frag: expected pyrender's shadow filter call"):
+        E._bilinear_shadow_shaders(str(tmp_path))
 
 
 def test_the_shadow_camera_ignores_hidden_models(engine):
@@ -142,8 +169,9 @@ def test_randomised_lighting_keeps_the_labels_and_the_bytes(tmp_path):
     config = json.loads((tmp_path / "one" / "pvbench_manifest.json").read_text())["config"]
     assert config["light_kinds"] == ["directional", "point", "spot"] and config["shadows"] is True
     assert config["ambient"] == "environment" and config["metallic"] == [0.0, 0.5]
+    assert config["shadow_filter"] == "bilinear"  # shadowed images depend on how the maps are filtered
     # at their defaults the new settings are not part of a dataset's identity: old datasets keep their hash
-    assert not {"light_kinds", "shadows", "ambient", "metallic", "roughness"} & set(
+    assert not {"light_kinds", "shadows", "shadow_filter", "ambient", "metallic", "roughness"} & set(
         json.loads((clean / "pvbench_manifest.json").read_text())["config"])
 
 
