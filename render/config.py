@@ -16,6 +16,7 @@ import numpy as np
 from pvbench.geometry.camera import LINEMOD_CAMERA, Camera
 from pvbench.occluders.occlusion import OcclusionSpec
 from pvbench.render.engine import SHADOW_FILTER
+from pvbench.render.tabletop import REVISION as TABLETOP_REVISION
 
 #: The object scene's rendering revision, part of its datasets' identity: a change
 #: of the renderer that changes the images of unchanged settings bumps it, so an
@@ -171,6 +172,8 @@ class RenderConfig:
                 d[k] = list(d[k])
         if self.shadows:  # how shadow maps are filtered changes shadowed images only
             d["shadow_filter"] = SHADOW_FILTER
+        if self.layout == "tabletop":
+            d["tabletop_revision"] = TABLETOP_REVISION
         if self.scene == "object":
             d["revision"] = RENDER_REVISION
         if tuple(self.distractors) == (0, 0) and self.distractor_dir is None:

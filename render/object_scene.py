@@ -393,6 +393,7 @@ class ObjectScene:
         for item, hull, T in zip(items, hulls, poses):
             item.T = T
             item.radius = tabletop.footprint(hull, T, item.centre)
+            item.outline = tabletop.outline(hull, T, item.centre)
         # each target's occluders: the extra objects after the distractors, in turn
         extras = items[len(ids):]
         reserved = {i: [o for j, o in enumerate(extras[n_dis:]) if j % len(ids) == k] for k, i in enumerate(ids)}

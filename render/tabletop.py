@@ -34,6 +34,9 @@ import numpy as np
 
 from pvbench.geometry.rotations import random_rotation
 
+#: The tabletop layout's revision, part of its datasets' identity (as the object scene's
+#: ``RENDER_REVISION``): 2: slides test footprints as convex outlines (they were circles).
+REVISION = 2
 #: the plane's half side, metres
 PLANE_HALF = 1.5
 #: texture repeats over the plane's side
@@ -58,7 +61,8 @@ TABLE_KEY = "table"
 @dataclass
 class Dropped:
     """One object on the table: its engine key, scale, pose (model to world, 4x4), footprint radius
-    (xy, metres, about its rest centre) and, for a target, its object id."""
+    (xy, metres, about its rest centre), for a target its object id, and the outline of its
+    footprint (:func:`outline`) when its hull is known."""
 
     key: str
     scale: float
@@ -67,6 +71,9 @@ class Dropped:
     centre: np.ndarray  # (3,) model-frame bounding-box centre, scaled
     obj_id: int | None = None
     hull: np.ndarray | None = None  # (N, 3) model-frame convex hull vertices, scaled
+    #: (K, 2) convex footprint about the rest centre (world xy offsets, metres) for the resting
+    #: orientation: a slide keeps the orientation, so the outline moves with the centre
+    outline: np.ndarray | None = None
 
     def centre_world(self) -> np.ndarray:
         return self.T[:3, :3] @ self.centre + self.T[:3, 3]
@@ -150,6 +157,18 @@ def drop(rng: np.random.Generator, hulls: list[np.ndarray], spread: int = 1) -> 
     return poses
 
 
+def outline(hull: np.ndarray, T: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """The convex outline (K, 2) of ``hull`` (model frame) posed at ``T`` seen from above: world xy
+    offsets from the posed ``centre``, counter-clockwise (the footprint that a slide moves)."""
+    import cv2
+
+    P = hull @ T[:3, :3].T + T[:3, 3]
+    c = T[:3, :3] @ centre + T[:3, 3]
+    xy = (P[:, :2] - c[:2]).astype(np.float32)
+    H = cv2.convexHull(xy, clockwise=False)[:, 0].astype(np.float64)
+    return H
+
+
 def footprint(hull: np.ndarray, T: np.ndarray, centre: np.ndarray) -> float:
     """Largest horizontal distance from the rest centre to a hull vertex, metres."""
     P = hull @ T[:3, :3].T + T[:3, 3]
@@ -192,11 +211,38 @@ def clear_of(items: list[Dropped], moving: Dropped, xy: np.ndarray, margin: floa
 
 
 def clear_along(items: list[Dropped], moving: Dropped, xys: np.ndarray, margin: float = 0.005) -> np.ndarray:
-    """:func:`clear_of` at each of the ground points ``xys`` (M, 2): (M,) bool."""
-    others = [o for o in items if o is not moving]
-    if not others:
-        return np.ones(len(xys), bool)
-    C = np.array([o.centre_world()[:2] for o in others])
-    R = np.array([o.radius for o in others]) + moving.radius + margin
-    d = np.linalg.norm(xys[:, None, :] - C[None], axis=2)
-    return ~(d < R[None]).any(axis=1)
+    """:func:`clear_of` at each of the ground points ``xys`` (M, 2): (M,) bool.
+
+    Two objects with outlines are clear when one of their edges' normals separates them by
+    ``margin`` (the separating-axis test of convex polygons: never clear where they overlap or come
+    closer than ``margin``) or their footprint circles (:attr:`Dropped.radius`, which hold the
+    outlines) are; without outlines, the circles must be apart.
+    """
+    xys = np.asarray(xys, np.float64)
+    ok = np.ones(len(xys), bool)
+    A = moving.outline if moving.outline is not None and len(moving.outline) >= 3 else None
+    if A is not None:
+        a_axes = _edge_normals(A)
+    for o in items:
+        if o is moving:
+            continue
+        c = o.centre_world()[:2]
+        circles = np.linalg.norm(xys - c, axis=1) >= o.radius + moving.radius + margin
+        if A is None or o.outline is None or len(o.outline) < 3:
+            ok &= circles
+            continue
+        B = o.outline + c
+        N = np.concatenate([a_axes, _edge_normals(B)])
+        pa, pb = A @ N.T, B @ N.T  # (K, E): the outlines on each axis, moving's about its centre
+        s = xys @ N.T  # (M, E): where moving's centre puts its interval
+        apart = (pa.max(axis=0) + s + margin <= pb.min(axis=0)) | (pb.max(axis=0) + margin <= pa.min(axis=0) + s)
+        ok &= circles | apart.any(axis=1)
+    return ok
+
+
+def _edge_normals(P: np.ndarray) -> np.ndarray:
+    """Unit normals (E, 2) of the edges of polygon ``P`` (K, 2)."""
+    E = np.roll(P, -1, axis=0) - P
+    N = np.stack([-E[:, 1], E[:, 0]], axis=1)
+    n = np.linalg.norm(N, axis=1)
+    return N[n > 1e-12] / n[n > 1e-12, None]

@@ -62,6 +62,7 @@ def test_tabletop_images_have_their_occlusion_exact_labels_and_the_same_bytes(tm
         assert (sample.depth > 0).mean() > 0.3  # the table is in the depth image
     config = json.loads((tmp_path / "one" / "pvbench_manifest.json").read_text())["config"]
     assert config["layout"] == "tabletop" and config["distractors"] == [3, 6]
+    assert config["tabletop_revision"] == tabletop.REVISION  # an older folder is not extended
     unoccluded = [*BASE, "--occlusion", "0", "--out", str(tmp_path / "free"), "--no-check"]
     assert main(unoccluded) == 0
     for label in BopDataset(tmp_path / "free", "train").labels:
@@ -114,6 +115,69 @@ def test_clearance_along_a_line_matches_the_pointwise_test():
                        for o in items if o is not moving)
         assert ok == expected
     assert along.any() and not along.all()
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    t = np.clip((p - a) @ (b - a) / max((b - a) @ (b - a), 1e-18), 0.0, 1.0)
+    return float(np.linalg.norm(p - a - t * (b - a)))
+
+
+def _inside(p: np.ndarray, P: np.ndarray) -> bool:  # P convex, counter-clockwise
+    E = np.roll(P, -1, axis=0) - P
+    return bool(((E[:, 0] * (p[1] - P[:, 1]) - E[:, 1] * (p[0] - P[:, 0])) >= 0).all())
+
+
+def _polygon_distance(A: np.ndarray, B: np.ndarray) -> float:
+    """Exact distance between convex polygons (0 when they overlap), by brute force."""
+    if any(_inside(p, B) for p in A) or any(_inside(p, A) for p in B):
+        return 0.0
+    for i in range(len(A)):
+        for j in range(len(B)):  # crossing edges
+            a, b, c, d = A[i], A[(i + 1) % len(A)], B[j], B[(j + 1) % len(B)]
+            def side(p, q, r):
+                return np.sign((q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0]))
+            if side(a, b, c) != side(a, b, d) and side(c, d, a) != side(c, d, b):
+                return 0.0
+    return min(min(_segment_distance(p, B[j], B[(j + 1) % len(B)]) for p in A for j in range(len(B))),
+               min(_segment_distance(p, A[i], A[(i + 1) % len(A)]) for p in B for i in range(len(A))))
+
+
+def test_footprints_are_convex_outlines_and_never_cleared_closer_than_the_margin():
+    """Slides test the objects' real footprints (convex outlines of their posed hulls), not their
+    circles: a position is clear only where the outlines keep the margin apart, and an elongated object
+    may stand where its circle would not fit."""
+    from pvbench.geometry.rotations import random_rotation
+
+    rng = np.random.default_rng(4)
+    box = np.array([[x, y, z] for x in (-0.06, 0.06) for y in (-0.012, 0.012) for z in (-0.01, 0.01)])
+    items = []
+    for i in range(5):
+        T = np.eye(4)
+        T[:3, :3] = random_rotation(rng)
+        T[:2, 3] = rng.uniform(-0.15, 0.15, 2)
+        hull = box * rng.uniform(0.6, 1.4, 3)
+        o = tabletop.Dropped(f"k{i}", 1.0, T, tabletop.footprint(hull, T, np.zeros(3)), np.zeros(3), hull=hull)
+        o.outline = tabletop.outline(hull, T, np.zeros(3))
+        items.append(o)
+    P = items[1].outline
+    E = np.roll(P, -1, axis=0) - P
+    assert len(P) >= 3 and ((E[:, 0] * np.roll(E[:, 1], -1) - E[:, 1] * np.roll(E[:, 0], -1)) > -1e-12).all()
+    moving = items[2]
+    xys = rng.uniform(-0.25, 0.25, (300, 2))
+    ok = tabletop.clear_along(items, moving, xys)
+    circles = np.array([all(np.hypot(*(o.T[:2, 3] - xy)) >= o.radius + moving.radius + 0.005
+                            for o in items if o is not moving) for xy in xys])
+    for xy, clear in zip(xys, ok):
+        gaps = [_polygon_distance(moving.outline + xy, o.outline + o.T[:2, 3]) for o in items if o is not moving]
+        if clear:
+            assert min(gaps) >= 0.005 - 1e-9
+        if min(gaps) == 0.0:
+            assert not clear
+    assert (ok & ~circles).sum() > 10 and not (circles & ~ok).any()  # looser than circles, never looser than the shapes
+    # without outlines, circles as before
+    for o in items:
+        o.outline = None
+    np.testing.assert_array_equal(tabletop.clear_along(items, moving, xys), circles)
 
 
 def test_the_projected_hull_bounds_what_a_silhouette_can_cover(models):
