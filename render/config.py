@@ -141,6 +141,8 @@ class RenderConfig:
     effects: tuple[str, ...] = ()
     distractors: tuple[int, int] = (0, 0)
     distractor_dir: str | None = None
+    #: the floating layout's textured wall behind the objects (see ``render/object_scene.py``)
+    backdrop: bool = False
     extra: dict = field(default_factory=dict)
 
     def identity(self) -> dict:
@@ -165,7 +167,7 @@ class RenderConfig:
         else:
             d["light_kinds"] = list(self.light_kinds)
         for k, default in (("shadows", False), ("ambient", "flat"), ("metallic", None), ("roughness", None),
-                           ("textures", None), ("layout", "floating")):
+                           ("textures", None), ("layout", "floating"), ("backdrop", False)):
             if d[k] == default:
                 del d[k]
             elif isinstance(d[k], tuple):

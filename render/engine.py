@@ -135,6 +135,9 @@ class Engine:
             inner._program_cache = type(inner._program_cache)(shader_dir=self._shader_dir)
         #: nodes that receive shadows but do not bound the shadow cameras (a support plane metres wide)
         self.shadow_receivers: set[str] = set()
+        #: (N, 3) points (OpenCV camera frame) the shadow cameras also frame, where shadows fall on a
+        #: receiver (None: none)
+        self.shadow_points: np.ndarray | None = None
         self._inner = inner
         # OSMesa has no framebuffer objects: one single-sample pass gives colour and depth
         self.antialias = antialias and self.renderer._platform.supports_framebuffers()
@@ -401,13 +404,21 @@ class Engine:
             self._inner._pvbench_shadow_box = None
         return color, self.renderer.render(self.scene, flags=F.DEPTH_ONLY)
 
+    def posed_corners(self, keys) -> np.ndarray:
+        """The corners (8 per key, 3) of the posed bounding boxes of the placed ``keys``, OpenCV camera
+        frame, metres."""
+        pts = [(scale * self._corners[k]) @ T[:3, :3].T + T[:3, 3] for k, (T, scale) in self._placed.items()
+               if k in set(keys)]
+        return np.concatenate(pts) if pts else np.zeros((0, 3))
+
     def _shadow_box(self, keys) -> tuple[np.ndarray, float] | None:
         """Centre (GL camera frame) and radius of a sphere around the posed boxes of ``keys``."""
-        pts = [(scale * self._corners[k]) @ T[:3, :3].T + T[:3, 3] for k, (T, scale) in self._placed.items()
-               if k in set(keys) and k not in self.shadow_receivers]
-        if not pts:
+        P = self.posed_corners([k for k in keys if k not in self.shadow_receivers])
+        if not len(P):
             return None
-        P = np.concatenate(pts) * np.array([1.0, -1.0, -1.0])  # OpenCV -> GL camera axes
+        if self.shadow_points is not None:
+            P = np.concatenate([P, self.shadow_points])
+        P = P * np.array([1.0, -1.0, -1.0])  # OpenCV -> GL camera axes
         lo, hi = P.min(axis=0), P.max(axis=0)
         radius = max(0.5 * float(np.linalg.norm(hi - lo)), 1e-3)
         if set(keys) & self.shadow_receivers:  # room for the shadows cast onto a receiver around the casters

@@ -66,6 +66,13 @@ from pvbench.render.engine import Engine, Light
 from pvbench.render import tabletop
 from pvbench.render.textures import patch_texture, procedural_bank, texture_bank
 
+#: The floating layout's wall (``RenderConfig.backdrop``): its node, its random stream (beside the
+#: image's), its largest tilt from facing the camera and its distance behind the objects.
+BACKDROP_KEY = "backdrop"
+BACKDROP_STREAM = 0xBAC
+BACKDROP_TILT_DEG = 35.0
+BACKDROP_GAP = (0.05, 0.5)
+
 DEPTH_EQ = 1e-4  # metres: "same surface" when comparing depths
 #: An occluder moved to its chosen place is re-rendered (not predicted from the
 #: shifted silhouette) when it comes this close to another target.
@@ -186,6 +193,14 @@ class ObjectScene:
             self.table_textures = self.textures or procedural_bank()
         elif config.layout != "floating":
             raise PvbenchError(f"layout '{config.layout}': expected floating or tabletop")
+        if config.backdrop:
+            if config.layout != "floating":
+                raise PvbenchError("backdrop: the floating layout's wall behind the objects; the tabletop layout "
+                                   "has its table")
+            self.engine.add_textured_mesh(BACKDROP_KEY, *tabletop.plane_mesh())
+            self.engine.shadow_receivers = {BACKDROP_KEY}
+            self.backdrop_textures = self.textures or procedural_bank()
+        self._seed = 0  # the image's seed while it renders (the backdrop's own draws)
         #: the nodes whose colour is a per-image tint (primitives, uncoloured distractor meshes)
         self.engine_tints = self.engine.tinted_keys()
         #: the world's up axis in the camera frame while a tabletop image is lit (None: the floating layout)
@@ -200,6 +215,7 @@ class ObjectScene:
     def render(self, split: str, index: int) -> Sample:
         """Render image ``index`` of ``split`` (deterministic for the config)."""
         seed = image_seed(self.cfg.seed, split, index)
+        self._seed = seed
         rng = np.random.default_rng(seed)
         ids = labelling.image_targets(self.target_ids, index, self.cfg.one_per_image)
         frame = oc.first_success(lambda: self._attempt(rng, ids))
@@ -300,7 +316,12 @@ class ObjectScene:
             eng.set_lights(self._lights(rng, targets), np.full(3, rng.uniform(0.15, 0.5)))
         if self.cfg.metallic is not None or self.cfg.roughness is not None:
             self._materials(rng, shown)
-        color, depth = eng.render(shown)
+        if self.cfg.backdrop and self.cfg.layout == "floating":
+            shown = [*shown, self._place_backdrop(shown)]
+        try:
+            color, depth = eng.render(shown)
+        finally:
+            eng.shadow_points = None
         eng.reset_materials()
         if self.cfg.ambient != "environment":
             bg = self.backgrounds.draw(rng, W, H)
@@ -324,6 +345,38 @@ class ObjectScene:
         return np.ascontiguousarray(rgb), depth_raw, labels, masks, visibs
 
     # --- pieces ------------------------------------------------------------------
+
+    def _place_backdrop(self, shown: list[str]) -> str:
+        """Pose the textured wall behind everything ``shown``; returns its node key.
+
+        Its draws come from a stream of its own (the image's seed and :data:`BACKDROP_STREAM`), so the
+        image's other draws, and thus its labels, are those it has without the wall. The plane faces
+        the camera, tilted by up to :data:`BACKDROP_TILT_DEG` in any direction and spun about its
+        normal, and stands :data:`BACKDROP_GAP` metres behind the farthest corner of the shown
+        objects' posed boxes (every corner at least that far in front of it, so it hides nothing);
+        it takes a random texture set under a near-white tint, and the shadow cameras also frame
+        the objects' boxes projected onto it, where their shadows fall.
+        """
+        eng = self.engine
+        rng = np.random.default_rng(np.random.SeedSequence([int(self._seed), BACKDROP_STREAM]))
+        tilt, heading = np.radians(rng.uniform(0.0, BACKDROP_TILT_DEG)), rng.uniform(0.0, 2 * np.pi)
+        n = np.array([np.sin(tilt) * np.cos(heading), np.sin(tilt) * np.sin(heading), -np.cos(tilt)])  # to the camera
+        gap = rng.uniform(*BACKDROP_GAP)
+        P = eng.posed_corners([k for k in shown if eng.has(k)])
+        # the plane n.X = n.(0, 0, d): every corner X with n.(X - (0, 0, d)) >= gap
+        d = float(((gap - P @ n) / -n[2]).max()) if len(P) else 1.0
+        a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        x = np.cross(a, n)
+        x /= np.linalg.norm(x)
+        y = np.cross(n, x)
+        spin = rng.uniform(0.0, 2 * np.pi)
+        x, y = np.cos(spin) * x + np.sin(spin) * y, -np.sin(spin) * x + np.cos(spin) * y
+        eng.place(BACKDROP_KEY, make_transform(np.stack([x, y, n], axis=1), [0.0, 0.0, d]))
+        eng.set_texture(BACKDROP_KEY, self.backdrop_textures[int(rng.integers(len(self.backdrop_textures)))])
+        eng.set_tint(BACKDROP_KEY, [*rng.uniform(0.75, 1.0, 3), 1.0])
+        if len(P):
+            eng.shadow_points = P - ((P - [0.0, 0.0, d]) @ n)[:, None] * n
+        return BACKDROP_KEY
 
     def _place_targets(self, rng: np.random.Generator, ids: list[int]) -> list[np.ndarray] | None:
         cam = self.cam

@@ -94,6 +94,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "lights sit 0.4-1.5 m from a target on the camera's side (object scene)")
     p.add_argument("--shadows", action=argparse.BooleanOptionalAction, default=None,
                    help="directional and spot lights cast shadows (shadow maps; point lights cast none)")
+    p.add_argument("--backdrop", action=argparse.BooleanOptionalAction, default=None,
+                   help="floating layout: a textured wall 0.05-0.5 m behind the objects, facing the camera within "
+                        "35 degrees, lit and shadowed like them and in the depth image (a --textures set, or "
+                        "procedural ones); the background shows beyond it")
     p.add_argument("--ambient", default=None, choices=["flat", "environment"],
                    help="flat: grey ambient light (default); environment: tinted by the background's mean colour")
     p.add_argument("--materials", default=None, metavar="SPEC",
@@ -161,10 +165,11 @@ def _range(text: str, name: str, cast=float) -> tuple:
 #: ``--randomise``: every randomisation on, as the flags' values (``pvbench bench render --randomise``
 #: renders the same); a flag given beside it keeps its own value.
 RANDOMISE = {"lights": "1:4", "light_kinds": "all", "shadows": True, "ambient": "environment",
-             "materials": "random", "textures": "procedural", "effects": "all", "distractor_count": "3:6"}
+             "materials": "random", "textures": "procedural", "effects": "all", "backdrop": True,
+             "distractor_count": "3:6"}
 #: The flags' own defaults, without ``--randomise``.
 PLAIN = {"lights": "1:3", "light_kinds": "directional", "shadows": False, "ambient": "flat", "materials": "fixed",
-         "textures": None, "effects": "none"}
+         "textures": None, "effects": "none", "backdrop": False}
 
 
 def randomise_help() -> str:
@@ -177,6 +182,8 @@ def apply_presets(args: argparse.Namespace) -> None:
     if randomise and args.scene != "object":
         raise PvbenchError("--randomise: the object scene's randomisations; the robot scene lights its "
                            "environment itself")
+    if getattr(args, "backdrop", None) is None and getattr(args, "layout", "floating") != "floating":
+        args.backdrop = False  # the wall is the floating layout's; the tabletop has its table
     for key, plain in PLAIN.items():
         if getattr(args, key, None) is None:
             setattr(args, key, RANDOMISE[key] if randomise else plain)
@@ -230,16 +237,20 @@ def build_config(args: argparse.Namespace):
         if not set(kinds) & {"objects", "primitives"}:
             raise PvbenchError(f"--occluders {args.occluders}: the tabletop layout's occluders stand on the table; "
                                "give objects and/or primitives (patches are the floating layout's)")
+    if args.backdrop and args.layout != "floating":
+        raise PvbenchError("--backdrop: the floating layout's wall behind the objects; the tabletop layout has "
+                           "its table")
     textures = args.textures
     if textures is not None and textures != "procedural":
         textures = str(Path(textures).resolve())
     lighting = {"lights": n_lights, "light_kinds": light_kinds, "shadows": bool(args.shadows),
-                "ambient": args.ambient, "textures": textures, "layout": args.layout, **materials}
+                "ambient": args.ambient, "textures": textures, "layout": args.layout, "backdrop": bool(args.backdrop),
+                **materials}
     if args.scene != "object":
         changed = [flag for flag, on in (("--lights", n_lights != (1, 3)), ("--light-kinds", light_kinds != ("directional",)),
                                          ("--shadows", args.shadows), ("--ambient", args.ambient != "flat"),
                                          ("--materials", any(v is not None for v in materials.values())),
-                                         ("--textures", textures is not None),
+                                         ("--textures", textures is not None), ("--backdrop", args.backdrop),
                                          ("--layout", args.layout != "floating")) if on]
         if changed:
             raise PvbenchError(f"{', '.join(changed)}: the object scene's lighting and materials; the robot scene "

@@ -5,6 +5,7 @@
 #
 #   bash scripts/experiments/transfer_pilot.sh                 # STEPS=2000 COUNT=1600 TEST_COUNT=60
 #   DATA_PLAIN=workspace/cpu-benchmark/datasets/duck-train bash scripts/experiments/transfer_pilot.sh
+#   RANDOMISED="--randomise --no-backdrop" bash scripts/experiments/transfer_pilot.sh   # the (b) arm's flags
 #
 # Resumable: a complete training set is kept, a finished model skipped, an interrupted one resumed.
 set -euo pipefail
@@ -19,7 +20,7 @@ for arm in plain randomised; do
   data="$ROOT/datasets/duck-train-$arm"
   flags=()
   if [ "$arm" = plain ] && [ -n "${DATA_PLAIN:-}" ]; then data=$DATA_PLAIN; fi
-  [ "$arm" = randomised ] && flags=(--randomise)
+  [ "$arm" = randomised ] && read -r -a flags <<< "${RANDOMISED:---randomise}"
   echo "== $(date -u +%T) $arm: training set $data"
   "$PV" render --objects duck --occlusion 0:0.6 --split train --count "$COUNT" --out "$data" --workers 2 --no-check "${flags[@]}"
   ws="$ROOT/$arm"

@@ -272,6 +272,9 @@ def test_randomise_turns_every_randomisation_on_and_a_flag_beside_it_wins(tmp_pa
     assert rnd.shadows and rnd.ambient == "environment" and rnd.textures == "procedural"
     assert rnd.metallic == (0.0, 0.5) and rnd.roughness == (0.05, 1.0)
     assert len(rnd.effects) == 6 and rnd.distractors == (3, 6)
+    assert rnd.backdrop and not plain.backdrop  # the floating layout's wall
+    assert not config("--randomise", "--layout", "tabletop").backdrop  # the tabletop has its table
+    assert not config("--randomise", "--no-backdrop").backdrop
     over = config("--randomise", "--no-shadows", "--lights", "2", "--effects", "jpeg", "--distractor-count", "1")
     assert not over.shadows and over.lights == (2, 2) and over.effects == ("jpeg",) and over.distractors == (1, 1)
     assert over.textures == "procedural"  # what is not overridden stays randomised
