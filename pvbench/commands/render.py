@@ -103,10 +103,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--materials", default=None, metavar="SPEC",
                    help="fixed: each mesh's own material (default); random: metallic 0:0.5 and roughness 0.05:1 per "
                         "object and image; or ranges, e.g. metallic=0:0.3,roughness=0.2:1")
-    p.add_argument("--textures", metavar="procedural|DIR",
+    p.add_argument("--textures", metavar="procedural|DIR|none",
                    help="surfaces of the primitives and patches: procedural (wood, stone, fabric, tiles with "
-                        "roughness and normal maps) or a folder of your own texture sets (default: vertex-colour "
-                        "patterns)")
+                        "roughness and normal maps), a folder of your own texture sets, or none: vertex-colour "
+                        "patterns (the default)")
     p.add_argument("--no-check", action="store_true", help="skip the dataset check at the end")
 
 
@@ -240,7 +240,7 @@ def build_config(args: argparse.Namespace):
     if args.backdrop and args.layout != "floating":
         raise PvbenchError("--backdrop: the floating layout's wall behind the objects; the tabletop layout has "
                            "its table")
-    textures = args.textures
+    textures = None if args.textures == "none" else args.textures
     if textures is not None and textures != "procedural":
         textures = str(Path(textures).resolve())
     lighting = {"lights": n_lights, "light_kinds": light_kinds, "shadows": bool(args.shadows),

@@ -275,6 +275,7 @@ def test_randomise_turns_every_randomisation_on_and_a_flag_beside_it_wins(tmp_pa
     assert rnd.backdrop and not plain.backdrop  # the floating layout's wall
     assert not config("--randomise", "--layout", "tabletop").backdrop  # the tabletop has its table
     assert not config("--randomise", "--no-backdrop").backdrop
+    assert config("--randomise", "--textures", "none").textures is None  # each part can be left out
     over = config("--randomise", "--no-shadows", "--lights", "2", "--effects", "jpeg", "--distractor-count", "1")
     assert not over.shadows and over.lights == (2, 2) and over.effects == ("jpeg",) and over.distractors == (1, 1)
     assert over.textures == "procedural"  # what is not overridden stays randomised

@@ -1,0 +1,138 @@
+"""The transfer study's table (``scripts/transfer_study.sh``): does training on randomised images carry
+over to the robot protocols?
+
+Each training arm (the plain object scene, every randomisation, every randomisation but one) trains one
+model of the same variant on the same number of images for the same steps, and is scored on the same
+test images of every protocol. The robot protocols are rendered by another engine (MuJoCo) in other
+scenes: the stand-in for the real-world gap. Per arm and protocol the table gives the 2D-projection rate
+(percent of targets, bootstrap 95% interval), the robot protocols' rates relative to the arm's own `lm`
+rate, and the arm's `lm` rate against the baseline arm's on the same targets (McNemar's exact test);
+an arm meets the goal when every robot protocol is within 20% (relative) of its `lm` rate and its `lm`
+rate is no lower than the baseline's.
+
+    python -m pvbench.benchmark.transfer ROOT plain randomised no-shadows ...   # Markdown to stdout
+    python -m pvbench.benchmark.transfer ROOT ARMS... --csv FILE                # and the cells as CSV
+
+``ROOT/ARM/results/results.csv`` is each arm's ``pvbench evaluate`` output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pvbench.benchmark.tables import bootstrap_mean, mcnemar
+from pvbench.errors import PvbenchError
+
+ROBOT = ("robot-land", "robot-surface", "robot-underwater")
+ORDER = ("lm", "lmo", "occ-mixed", *ROBOT)
+#: a robot protocol meets the goal at this share of the arm's own `lm` rate
+WITHIN = 0.8
+
+
+def load_arms(root: Path, arms: list[str]) -> dict[str, pd.DataFrame]:
+    """Each arm's results (``root/arm/results/results.csv``); a missing file is an error naming it."""
+    out = {}
+    for arm in arms:
+        path = Path(root) / arm / "results" / "results.csv"
+        if not path.is_file():
+            raise PvbenchError(f"{path}: no results for arm '{arm}' (run scripts/transfer_study.sh for it first)")
+        out[arm] = pd.read_csv(path)
+    return out
+
+
+def _passes(df: pd.DataFrame, method: str, protocol: str) -> pd.Series:
+    sub = df[(df["method"] == method) & (df["protocol"] == protocol)]
+    return sub.set_index(["scene_id", "im_id", "gt_id"])["proj_pass"].astype(bool)
+
+
+def transfer_rows(frames: dict[str, pd.DataFrame], method: str = "pvnet", baseline: str = "plain") -> list[dict]:
+    """One row per arm: per protocol the 2D-projection cell, the robot rates relative to `lm`, the `lm`
+    difference to ``baseline`` (points, McNemar p on the targets both scored) and the goal's verdict."""
+    protocols = [p for p in ORDER if any((f["protocol"] == p).any() for f in frames.values())]
+    protocols += sorted({p for f in frames.values() for p in f["protocol"].unique()} - set(protocols))
+    base = frames.get(baseline)
+    rows = []
+    for arm, df in frames.items():
+        if not (df["method"] == method).any():
+            raise PvbenchError(f"arm '{arm}': no rows of method '{method}' in its results")
+        row: dict = {"arm": arm, "cells": {}}
+        for protocol in protocols:
+            p = _passes(df, method, protocol)
+            row["cells"][protocol] = bootstrap_mean([p.to_numpy(float)], seed=len(p) * 7919 + len(protocol))
+        lm = row["cells"].get("lm")
+        ratios = {}
+        for protocol in ROBOT:
+            cell = row["cells"].get(protocol)
+            if lm is not None and cell is not None and cell.n and lm.n:
+                ratios[protocol] = cell.value / lm.value if lm.value > 0 else float("nan")
+        row["ratios"] = ratios
+        row["lm_vs_base"] = None
+        if base is not None and arm != baseline and lm is not None:
+            a, b = _passes(df, method, "lm"), _passes(base, method, "lm")
+            common = a.index.intersection(b.index)
+            if len(common):
+                _, _, p = mcnemar(a[common].to_numpy(), b[common].to_numpy())
+                row["lm_vs_base"] = (float(100 * (a[common].mean() - b[common].mean())), p, len(common))
+        robot_ok = bool(ratios) and len(ratios) == len([r for r in ROBOT if r in row["cells"]]) and all(
+            r >= WITHIN for r in ratios.values())
+        lm_ok = row["lm_vs_base"] is None or bool(row["lm_vs_base"][0] >= 0)
+        row["goal"] = bool(robot_ok and lm_ok) if arm != baseline else None
+        rows.append(row)
+    return rows
+
+
+def markdown(rows: list[dict], baseline: str = "plain") -> str:
+    protocols = list(rows[0]["cells"]) if rows else []
+    head = ["arm", *(f"{p} 2D proj. %" for p in protocols), "robot / lm", f"lm vs {baseline} (points, p)", "goal"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in rows:
+        ratios = " / ".join(f"{row['ratios'][p]:.2f}" if p in row["ratios"] and np.isfinite(row["ratios"][p])
+                            else "-" for p in ROBOT if p in row["cells"])
+        d = row["lm_vs_base"]
+        vs = "-" if d is None else f"{d[0]:+.1f} (p {d[1]:.2f}, {d[2]} targets)"
+        goal = "-" if row["goal"] is None else ("met" if row["goal"] else "not met")
+        lines.append("| " + " | ".join([row["arm"], *(row["cells"][p].text() for p in protocols), ratios or "-", vs,
+                                         goal]) + " |")
+    lines.append("")
+    lines.append(f"2D projection: reprojection error of the model's points under 5 px; robot / lm: each robot "
+                 f"protocol's rate over the arm's own `lm` rate (goal: at least {WITHIN:.1f} on every one, and "
+                 f"`lm` no lower than the {baseline} arm's on the same targets).")
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(rows: list[dict], path: Path) -> None:
+    out = []
+    for row in rows:
+        for protocol, cell in row["cells"].items():
+            out.append({"arm": row["arm"], "protocol": protocol, "metric": "proj_pass", "value": cell.value,
+                        "ci_low": cell.lo, "ci_high": cell.hi, "n": cell.n,
+                        "relative_to_lm": row["ratios"].get(protocol, np.nan)})
+    pd.DataFrame(out).to_csv(path, index=False, float_format="%.4g")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m pvbench.benchmark.transfer", description=__doc__.split("\n\n")[0])
+    p.add_argument("root", type=Path, help="the study's folder (scripts/transfer_study.sh's ROOT)")
+    p.add_argument("arms", nargs="+", help="arm names, sub-folders of ROOT")
+    p.add_argument("--method", default="pvnet")
+    p.add_argument("--baseline", default="plain")
+    p.add_argument("--csv", type=Path, help="also write the cells as CSV")
+    args = p.parse_args(argv)
+    try:
+        rows = transfer_rows(load_arms(args.root, args.arms), args.method, args.baseline)
+    except PvbenchError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    sys.stdout.write(markdown(rows, args.baseline))
+    if args.csv:
+        to_csv(rows, args.csv)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,84 @@
+#!/usr/bin/env bash
+# The transfer study: does training on randomised images carry over to the robot protocols (MuJoCo
+# renders of other scenes, the stand-in for the real-world gap)? One `pvnet` per training arm, the same
+# object, image count and steps, each scored on the same test images of every protocol, then the table
+# (python -m pvbench.benchmark.transfer): per arm and protocol the 2D-projection rate, the robot
+# protocols relative to the arm's own `lm` rate, and `lm` against the plain arm's.
+#
+# Arms (the floating layout unless named):
+#   plain           the object scene's defaults
+#   randomised      --randomise: every randomisation
+#   no-lights no-shadows no-ambient no-materials no-textures no-effects no-distractors no-backdrop
+#                   every randomisation but that one (the leave-one-out ablation)
+#   tabletop        --randomise --layout tabletop: objects dropped onto a textured plane, cameras on a shell
+#
+#   bash scripts/transfer_study.sh                                   # every arm, the `cpu` recipe's steps
+#   ARMS=plain,randomised STEPS=1200 bash scripts/transfer_study.sh  # two arms, a short budget
+#   DATA_PLAIN=workspace/cpu-benchmark/datasets/duck-train ARMS=plain,no-backdrop STEPS=1200 bash scripts/transfer_study.sh
+#   PROFILE=tiny COUNT=16 TEST_COUNT=2 STEPS=20 ARMS=plain,no-effects ROOT=/tmp/t bash scripts/transfer_study.sh   # smoke run
+#
+# Resumable: a complete training set is kept, a finished model skipped, an interrupted one resumed, and
+# an arm already scored is not scored again (delete its results/ to re-score it).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV=${VENV:-.venv}
+PV="$VENV/bin/pvbench"
+PY="$VENV/bin/python"
+ALL_ARMS="plain,randomised,no-lights,no-shadows,no-ambient,no-materials,no-textures,no-effects,no-distractors,no-backdrop,tabletop"
+ARMS=${ARMS:-$ALL_ARMS}
+OBJECT=${OBJECT:-duck}
+STEPS=${STEPS:-}          # empty: the profile's own
+PROFILE=${PROFILE:-cpu}
+COUNT=${COUNT:-1600}
+TEST_COUNT=${TEST_COUNT:-60}
+ROOT=${ROOT:-workspace/transfer}
+
+arm_flags() {
+  case "$1" in
+    plain) echo "" ;;
+    randomised) echo "--randomise" ;;
+    no-lights) echo "--randomise --lights 1:3 --light-kinds directional" ;;
+    no-shadows) echo "--randomise --no-shadows" ;;
+    no-ambient) echo "--randomise --ambient flat" ;;
+    no-materials) echo "--randomise --materials fixed" ;;
+    no-textures) echo "--randomise --textures none" ;;
+    no-effects) echo "--randomise --effects none" ;;
+    no-distractors) echo "--randomise --distractor-count 0" ;;
+    no-backdrop) echo "--randomise --no-backdrop" ;;
+    tabletop) echo "--randomise --layout tabletop" ;;
+    *) return 1 ;;
+  esac
+}
+for arm in ${ARMS//,/ }; do
+  arm_flags "$arm" > /dev/null || { echo "ARMS: unknown arm '$arm'; expected some of $ALL_ARMS" >&2; exit 2; }
+done
+
+mkdir -p "$ROOT/protocols"
+for arm in ${ARMS//,/ }; do
+  read -r -a flags <<< "$(arm_flags "$arm")"
+  data="$ROOT/datasets/$OBJECT-train-$arm"
+  if [ "$arm" = plain ] && [ -n "${DATA_PLAIN:-}" ]; then data=$DATA_PLAIN; fi
+  echo "== $(date -u +%T) $arm: training set $data (${flags[*]:-the defaults})"
+  "$PV" render --objects "$OBJECT" --occlusion 0:0.6 --split train --count "$COUNT" --out "$data" --workers 2 \
+    --no-check "${flags[@]}"
+  ws="$ROOT/$arm"
+  mkdir -p "$ws/models"
+  [ -e "$ws/protocols" ] || ln -s ../protocols "$ws/protocols"  # every arm scores the same test images
+  out="$ws/models/pvnet-$OBJECT-$PROFILE"
+  again=()
+  [ -f "$out/checkpoint.pt" ] && again=(--resume)
+  echo "== $(date -u +%T) $arm: pvnet${STEPS:+, $STEPS steps}"
+  "$PV" train --variant pvnet --objects "$OBJECT" --data "$data" --profile "$PROFILE" ${STEPS:+--steps "$STEPS"} \
+    --out "$out" --no-progress "${again[@]}"
+  if [ -f "$ws/results/results.csv" ]; then
+    echo "== $(date -u +%T) $arm: already scored ($ws/results)"
+    continue
+  fi
+  echo "== $(date -u +%T) $arm: evaluate on every protocol"
+  PVBENCH_WORKSPACE=$ws "$PV" evaluate --objects "$OBJECT" --models "pvnet-$OBJECT-$PROFILE" --count "$TEST_COUNT" \
+    --no-oracle --workers 2
+  PVBENCH_WORKSPACE=$ws "$PV" tables --quiet
+done
+echo "== $(date -u +%T) the table: $ROOT/transfer.md, $ROOT/transfer.csv"
+# shellcheck disable=SC2086
+"$PY" -m pvbench.benchmark.transfer "$ROOT" ${ARMS//,/ } --csv "$ROOT/transfer.csv" | tee "$ROOT/transfer.md"

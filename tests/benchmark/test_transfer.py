@@ -1,0 +1,77 @@
+"""The transfer study's table (benchmark/transfer.py) and its script's arms."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pvbench.benchmark import transfer
+from pvbench.errors import PvbenchError
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _frame(rates: dict[str, list[int]]) -> pd.DataFrame:
+    rows = []
+    for protocol, passes in rates.items():
+        for i, ok in enumerate(passes):
+            rows.append({"method": "pvnet", "protocol": protocol, "scene_id": 0, "im_id": i, "gt_id": 0,
+                         "proj_pass": bool(ok)})
+    return pd.DataFrame(rows)
+
+
+def _arm(lm: int, robot: int, n: int = 20) -> pd.DataFrame:
+    """``lm`` and each robot protocol passing for the first ``lm`` / ``robot`` of ``n`` targets."""
+    ones = lambda k: [1] * k + [0] * (n - k)  # noqa: E731
+    return _frame({"lm": ones(lm), "lmo": ones(lm // 2), **{p: ones(robot) for p in transfer.ROBOT}})
+
+
+def test_rates_ratios_paired_test_and_the_goal():
+    frames = {"plain": _arm(10, 2), "good": _arm(12, 11), "worse-lm": _arm(6, 6), "far": _arm(12, 6)}
+    rows = {r["arm"]: r for r in transfer.transfer_rows(frames)}
+    assert rows["plain"]["cells"]["lm"].value == pytest.approx(50.0)
+    assert rows["plain"]["cells"]["lm"].n == 20
+    assert list(rows["plain"]["cells"]) == ["lm", "lmo", *transfer.ROBOT]  # the protocols in their order
+    assert rows["good"]["ratios"]["robot-land"] == pytest.approx(11 / 12)
+    assert rows["plain"]["goal"] is None  # the baseline is not judged against itself
+    assert rows["good"]["goal"] is True
+    assert rows["far"]["goal"] is False  # robot at 0.5 of lm
+    assert rows["worse-lm"]["goal"] is False  # robot = lm, but lm below the plain arm's
+    d, p, n = rows["worse-lm"]["lm_vs_base"]
+    assert d == pytest.approx(-20.0) and n == 20 and 0 < p <= 1
+    # paired on the same targets: 4 targets pass on plain only
+    from pvbench.benchmark.tables import mcnemar
+    assert p == pytest.approx(mcnemar(np.r_[np.ones(6), np.zeros(14)], np.r_[np.ones(10), np.zeros(10)])[2])
+    text = transfer.markdown(list(rows.values()))
+    assert "| good | 60.0 [" in text and "| met |" in text and "not met" in text
+    assert "-20.0 (p " in text
+
+
+def test_missing_results_and_method_are_clear_errors(tmp_path, capsys):
+    with pytest.raises(PvbenchError, match="no results for arm 'absent'"):
+        transfer.load_arms(tmp_path, ["absent"])
+    with pytest.raises(PvbenchError, match="no rows of method 'cos-pvnet'"):
+        transfer.transfer_rows({"plain": _arm(5, 5)}, method="cos-pvnet")
+    (tmp_path / "plain" / "results").mkdir(parents=True)
+    _arm(5, 4).to_csv(tmp_path / "plain" / "results" / "results.csv", index=False)
+    assert transfer.main([str(tmp_path), "plain", "--csv", str(tmp_path / "t.csv")]) == 0
+    assert "| plain | 25.0 [" in capsys.readouterr().out
+    cells = pd.read_csv(tmp_path / "t.csv")
+    assert set(cells["protocol"]) == {"lm", "lmo", *transfer.ROBOT}
+    assert cells.loc[cells["protocol"] == "robot-land", "relative_to_lm"].item() == pytest.approx(0.8)
+    assert transfer.main([str(tmp_path), "plain", "nothing"]) == 2
+    assert "nothing" in capsys.readouterr().err
+
+
+def test_the_study_script_refuses_an_unknown_arm_before_any_work(tmp_path):
+    env = dict(os.environ, ARMS="plain,no-glitter", ROOT=str(tmp_path / "t"))
+    proc = subprocess.run(["bash", str(ROOT / "scripts" / "transfer_study.sh")], capture_output=True, text=True,
+                          env=env, timeout=60)
+    assert proc.returncode == 2
+    assert "ARMS: unknown arm 'no-glitter'" in proc.stderr
+    assert not (tmp_path / "t").exists()
