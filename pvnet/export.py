@@ -174,6 +174,9 @@ class OnnxNetwork:
         if threads:
             options.intra_op_num_threads = int(threads)
             options.inter_op_num_threads = 1
+        if os.environ.get("PVBENCH_ORT_SPIN", "0") != "1":
+            # the pool's threads sleep after a run instead of spinning: voting follows on the same cores
+            options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
         except Exception as exc:

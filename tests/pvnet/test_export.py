@@ -158,7 +158,7 @@ def test_the_plain_example_runs_without_pvbench_or_torch(trained, tmp_path) -> N
     assert len(EXAMPLE.read_text().splitlines()) <= 45
 
 
-def test_export_and_runtime_bad_input_is_a_clear_error(trained, tmp_path) -> None:
+def test_export_and_runtime_bad_input_is_a_clear_error(trained, tmp_path, monkeypatch) -> None:
     root, data, models = trained
     bad = tmp_path / "bad"
     bad.mkdir()
@@ -177,6 +177,12 @@ def test_export_and_runtime_bad_input_is_a_clear_error(trained, tmp_path) -> Non
         Predictor(models["pvnet"], runtime="onnx")  # a checkpoint given to onnxruntime
     net = OnnxNetwork(path, threads=1)
     assert net(torch.zeros(1, 3, 64, 64))["seg"].shape == (1, 2, 64, 64)
+    # the pool's threads sleep after a run (voting follows on the same cores); PVBENCH_ORT_SPIN=1 lets them spin
+    spin = "session.intra_op.allow_spinning"
+    assert net.session.get_session_options().get_session_config_entry(spin) == "0"
+    monkeypatch.setenv("PVBENCH_ORT_SPIN", "1")
+    with pytest.raises(RuntimeError, match="does not have configuration"):  # onnxruntime's default: spinning
+        OnnxNetwork(path, threads=2).session.get_session_options().get_session_config_entry(spin)
     with pytest.raises(PvbenchError, match="exported for 64x64 inputs, got 96x128"):
         net(torch.zeros(1, 3, 96, 128))
     other = tmp_path / "other.onnx"  # an ONNX model that pvbench did not write
