@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pvbench.benchmark.tables import bootstrap_mean, mcnemar
+from pvbench.benchmark.tables import _seed, bootstrap_mean, mcnemar
 from pvbench.errors import PvbenchError
 
 ROBOT = ("robot-land", "robot-surface", "robot-underwater")
@@ -63,7 +63,7 @@ def transfer_rows(frames: dict[str, pd.DataFrame], method: str = "pvnet", baseli
         row: dict = {"arm": arm, "cells": {}}
         for protocol in protocols:
             p = _passes(df, method, protocol)
-            row["cells"][protocol] = bootstrap_mean([p.to_numpy(float)], seed=len(p) * 7919 + len(protocol))
+            row["cells"][protocol] = bootstrap_mean([p.to_numpy(float)], seed=_seed("transfer", protocol, method))
         lm = row["cells"].get("lm")
         ratios = {}
         for protocol in ROBOT:

@@ -316,7 +316,7 @@ class ObjectScene:
             eng.set_lights(self._lights(rng, targets), np.full(3, rng.uniform(0.15, 0.5)))
         if self.cfg.metallic is not None or self.cfg.roughness is not None:
             self._materials(rng, shown)
-        if self.cfg.backdrop and self.cfg.layout == "floating":
+        if self.cfg.backdrop:  # the floating layout's (the scene refuses it with the tabletop)
             shown = [*shown, self._place_backdrop(shown)]
         try:
             color, depth = eng.render(shown)
@@ -362,7 +362,7 @@ class ObjectScene:
         tilt, heading = np.radians(rng.uniform(0.0, BACKDROP_TILT_DEG)), rng.uniform(0.0, 2 * np.pi)
         n = np.array([np.sin(tilt) * np.cos(heading), np.sin(tilt) * np.sin(heading), -np.cos(tilt)])  # to the camera
         gap = rng.uniform(*BACKDROP_GAP)
-        P = eng.posed_corners([k for k in shown if eng.has(k)])
+        P = eng.posed_corners(shown)  # the models' boxes (a patch is no node)
         # the plane n.X = n.(0, 0, d): every corner X with n.(X - (0, 0, d)) >= gap
         d = float(((gap - P @ n) / -n[2]).max()) if len(P) else 1.0
         a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])

@@ -28,7 +28,7 @@ The world frame has +z up and the plane at z = 0.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -74,6 +74,9 @@ class Dropped:
     #: (K, 2) convex footprint about the rest centre (world xy offsets, metres) for the resting
     #: orientation: a slide keeps the orientation, so the outline moves with the centre
     outline: np.ndarray | None = None
+    #: per other object's key, the separating axes of the two outlines and both outlines' extents on
+    #: them about their centres: constant while both keep their orientation (:func:`clear_along`)
+    _axes: dict = field(default_factory=dict, repr=False, compare=False)
 
     def centre_world(self) -> np.ndarray:
         return self.T[:3, :3] @ self.centre + self.T[:3, 3]
@@ -221,8 +224,6 @@ def clear_along(items: list[Dropped], moving: Dropped, xys: np.ndarray, margin: 
     xys = np.asarray(xys, np.float64)
     ok = np.ones(len(xys), bool)
     A = moving.outline if moving.outline is not None and len(moving.outline) >= 3 else None
-    if A is not None:
-        a_axes = _edge_normals(A)
     for o in items:
         if o is moving:
             continue
@@ -231,11 +232,13 @@ def clear_along(items: list[Dropped], moving: Dropped, xys: np.ndarray, margin: 
         if A is None or o.outline is None or len(o.outline) < 3:
             ok &= circles
             continue
-        B = o.outline + c
-        N = np.concatenate([a_axes, _edge_normals(B)])
-        pa, pb = A @ N.T, B @ N.T  # (K, E): the outlines on each axis, moving's about its centre
-        s = xys @ N.T  # (M, E): where moving's centre puts its interval
-        apart = (pa.max(axis=0) + s + margin <= pb.min(axis=0)) | (pb.max(axis=0) + margin <= pa.min(axis=0) + s)
+        if o.key not in moving._axes:
+            N = np.concatenate([_edge_normals(A), _edge_normals(o.outline)])
+            pa, pb = A @ N.T, o.outline @ N.T  # (K, E): each outline on each axis, about its own centre
+            moving._axes[o.key] = (N, pa.min(axis=0), pa.max(axis=0), pb.min(axis=0), pb.max(axis=0))
+        N, a_lo, a_hi, b_lo, b_hi = moving._axes[o.key]
+        s = (xys - c) @ N.T  # (M, E): moving's centre relative to o's, on each axis
+        apart = (a_hi + s + margin <= b_lo) | (b_hi + margin <= a_lo + s)
         ok &= circles | apart.any(axis=1)
     return ok
 
