@@ -43,6 +43,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser(argv)
     args = parser.parse_args(argv)
     args._argv = argv  # the command line as given (`train --ddp N` relaunches it under torchrun)
+    if isinstance(getattr(args, "backend", None), str):  # a command that renders: its GL probe overlaps the imports
+        from pvbench.render.backends import prefetch
+
+        prefetch(args.backend)
     module = importlib.import_module(args._module)
     try:
         return int(module.run(args) or 0)

@@ -16,6 +16,7 @@ version that end up in the dataset manifest.
 
 from __future__ import annotations
 
+import atexit
 import ctypes.util
 import functools
 import json
@@ -50,6 +51,41 @@ r.delete()
 """
 
 
+#: Probes started ahead of need by :func:`prefetch`, by backend.
+_PENDING: dict[str, subprocess.Popen] = {}
+
+
+def _start_probe(backend: str) -> subprocess.Popen:
+    env = dict(os.environ, PYOPENGL_PLATFORM=backend)
+    return subprocess.Popen([sys.executable, "-c", _PROBE, backend], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env)
+
+
+def _stop_pending() -> None:
+    for proc in _PENDING.values():
+        proc.kill()
+        proc.wait()
+    _PENDING.clear()
+
+
+atexit.register(_stop_pending)
+
+
+def prefetch(requested: str = "auto") -> None:
+    """Start probing the backend that ``resolve(requested)`` asks for first, in the background.
+
+    The probe is a Python process that imports pyrender and creates a
+    context (about 1.5 s on a CPU); a command that will render calls this
+    before its own imports so that the two overlap. :func:`probe` then waits
+    for that process instead of starting one; a probe never asked for is
+    stopped at exit.
+    """
+    backend = BACKENDS[0] if requested == "auto" else requested
+    if backend not in BACKENDS or backend in _PENDING or ctypes.util.find_library(_LIBRARY[backend]) is None:
+        return
+    _PENDING[backend] = _start_probe(backend)
+
+
 @functools.lru_cache(maxsize=None)
 def probe(backend: str) -> dict | str:
     """GL info ``{"backend", "gl_vendor", "gl_renderer", "gl_version"}``, or why it is unavailable."""
@@ -57,17 +93,17 @@ def probe(backend: str) -> dict | str:
         return f"unknown backend '{backend}'"
     if ctypes.util.find_library(_LIBRARY[backend]) is None:
         return f"lib{_LIBRARY[backend]} not found (install: {_INSTALL_HINT[backend]})"
-    env = dict(os.environ, PYOPENGL_PLATFORM=backend)
+    proc = _PENDING.pop(backend, None) or _start_probe(backend)
     try:
-        proc = subprocess.run(
-            [sys.executable, "-c", _PROBE, backend], capture_output=True, text=True, timeout=120, env=env
-        )
+        stdout, stderr = proc.communicate(timeout=120)
     except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
         return "creating a context timed out"
     if proc.returncode != 0:
-        last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+        last = (stderr.strip().splitlines() or ["no output"])[-1]
         return f"cannot create an offscreen context ({last}); install: {_INSTALL_HINT[backend]}"
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return json.loads(stdout.strip().splitlines()[-1])
 
 
 def available_backends() -> list[str]:

@@ -273,6 +273,8 @@ def run(job: RenderJob) -> RenderSummary:
         import_ray()  # not installed: the error names the extra, before the folder is touched
         if job.ray_address:
             check_reachable(job.ray_address)
+    import trimesh  # noqa: F401  (the meshes need it; imported while a prefetched GL probe runs)
+
     info = backends.resolve(job.backend)
     models = open_models(cfg.models)
     models.resolve(",".join(cfg.objects))  # unknown names -> error listing the known ones

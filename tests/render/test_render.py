@@ -224,6 +224,40 @@ def test_unavailable_backend_names_the_others(monkeypatch):
         backends.resolve("vulkan")
 
 
+def test_a_prefetched_probe_is_the_one_probe_waits_for(monkeypatch):
+    """`prefetch` starts the probe early; `probe` then waits for that process (it starts none) and reports
+    what a probe of its own reports; a prefetched probe never asked for is stopped at exit."""
+    import subprocess
+
+    backends.probe.cache_clear()
+    expected = backends.probe("egl")
+    backends.probe.cache_clear()
+    started = []
+    real_start = backends._start_probe
+
+    def counting(backend):
+        started.append(backend)
+        return real_start(backend)
+
+    monkeypatch.setattr(backends, "_start_probe", counting)
+    try:
+        backends.prefetch("auto")  # auto asks EGL first
+        backends.prefetch("egl")  # already pending: not started twice
+        assert started == ["egl"] and set(backends._PENDING) == {"egl"}
+        assert backends.probe("egl") == expected and started == ["egl"] and not backends._PENDING
+        backends.prefetch("vulkan")  # not a backend: nothing started
+        assert started == ["egl"]
+        backends.probe.cache_clear()
+        backends.prefetch("egl")
+        proc = backends._PENDING["egl"]
+        backends._stop_pending()  # what exit does
+        assert proc.poll() is not None and not backends._PENDING
+        assert isinstance(proc, subprocess.Popen)
+    finally:
+        backends._stop_pending()
+        backends.probe.cache_clear()
+
+
 def test_render_ends_with_the_check_and_writes_a_preview(tmp_path, capsys):
     out = tmp_path / "p"
     sheet = tmp_path / "sheet.png"
