@@ -21,7 +21,7 @@ demo: $(STAMP)
 
 ## make test: install the core and every extra, then run the whole test suite
 test: $(TEST_STAMP)
-	$(VENV)/bin/python -m pytest -q
+	$(VENV)/bin/python -m pytest -q -n auto --dist loadfile
 
 ## regenerate the bundled models (byte-identical)
 models: $(STAMP)

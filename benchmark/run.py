@@ -14,6 +14,7 @@ is evaluated, unless ``protocols`` names more.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -153,10 +154,22 @@ def _check_filters(pixel_filter: str | None, also: Sequence[str]) -> tuple[str |
 def _predictors(folder: Path, device: str | None, pixel_filter: str | None, also: tuple[str, ...],
                 pipeline: str = "auto") -> list:
     """The model's predictor: its own filter (or ``pixel_filter``), plus the ablation filters it supports,
-    all voting on one network run per image."""
+    all voting on one network run per image.
+
+    A predictor keeps no state between images (voting reseeds on every call), so one process loads
+    each model once and scores every protocol with it (a checkpoint written since is loaded again).
+    """
+    ckpt = folder / "checkpoint.pt"
+    stamp = (ckpt.stat().st_mtime_ns, ckpt.stat().st_size) if ckpt.is_file() else None
+    return [_predictor(folder.resolve(), stamp, device, pixel_filter, also, pipeline)]
+
+
+@functools.lru_cache(maxsize=8)
+def _predictor(folder: Path, stamp: tuple[int, int] | None, device: str | None, pixel_filter: str | None,
+               also: tuple[str, ...], pipeline: str):
     from pvbench.pvnet.predict import Predictor
 
-    return [Predictor(folder, device=device, pixel_filter=pixel_filter, also_filters=also, pipeline=pipeline)]
+    return Predictor(folder, device=device, pixel_filter=pixel_filter, also_filters=also, pipeline=pipeline)
 
 
 def _scene_available(scene: str) -> bool:

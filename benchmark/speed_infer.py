@@ -68,6 +68,7 @@ class InferBenchOptions:
         threads: thread counts to time.
         count: images timed per runtime and thread count (after ``warmup``).
         accuracy: score each protocol's targets per runtime (off: speed only).
+        accuracy_count: score only the first this many images of each protocol (None: every image).
         calibrate: the int8 calibration dataset (default: the model's training set).
         json: also write the results here.
     """
@@ -80,6 +81,7 @@ class InferBenchOptions:
     count: int = 30
     warmup: int = 3
     accuracy: bool = True
+    accuracy_count: int | None = None
     calibrate: Path | None = None
     json: Path | None = None
 
@@ -93,6 +95,8 @@ class InferBenchOptions:
             raise PvbenchError(f"--threads must be positive whole numbers, got {self.threads}")
         if self.count < 1:
             raise PvbenchError(f"--count must be at least 1, got {self.count}")
+        if self.accuracy_count is not None and self.accuracy_count < 1:
+            raise PvbenchError(f"--accuracy-count must be at least 1, got {self.accuracy_count}")
 
 
 def _protocol_sets(opts: InferBenchOptions, obj: str) -> dict[str, Path]:
@@ -157,7 +161,8 @@ def _network_640(predictor, repeats: int) -> float:
     return float(np.median(times))
 
 
-def _accuracy(predictor, sets: dict[str, Path]) -> tuple[dict[str, dict[str, float]], dict[tuple, np.ndarray]]:
+def _accuracy(predictor, sets: dict[str, Path], count: int | None = None
+              ) -> tuple[dict[str, dict[str, float]], dict[tuple, np.ndarray]]:
     from pvbench.benchmark.evaluate import model_points, score
     from pvbench.dataset.images import read_rgb
     from pvbench.dataset.reader import BopDataset
@@ -166,7 +171,7 @@ def _accuracy(predictor, sets: dict[str, Path]) -> tuple[dict[str, dict[str, flo
     for name, folder in sets.items():
         ds = BopDataset(folder, "test")
         rows = []
-        for lab in ds.labels:
+        for lab in ds.labels[:count]:
             rgb = read_rgb(lab.rgb_path)
             preds = {p.obj_id: p for p in predictor.predict(rgb, lab.camera)}
             for gt_id, t in enumerate(lab.targets):
@@ -236,7 +241,7 @@ def measure(opts: InferBenchOptions) -> dict[str, Any]:
                 # torch fp32 first: the others' keypoints are compared with its
                 for runtime in sorted(opts.runtimes, key=lambda r: r != "torch-fp32"):
                     p = _predictor(opts, runtime, max(opts.threads), files)
-                    acc, kps = _accuracy(p, sets)
+                    acc, kps = _accuracy(p, sets, opts.accuracy_count)
                     if runtime == "torch-fp32":
                         ref_kp = kps
                     d = [float(np.nanmax(np.abs(kps[k] - ref_kp[k]))) for k in kps if k in ref_kp

@@ -26,6 +26,7 @@
 
 from __future__ import annotations
 
+import importlib
 import multiprocessing as mp
 import os
 import shutil
@@ -273,7 +274,7 @@ def run(job: RenderJob) -> RenderSummary:
         import_ray()  # not installed: the error names the extra, before the folder is touched
         if job.ray_address:
             check_reachable(job.ray_address)
-    import trimesh  # noqa: F401  (the meshes need it; imported while a prefetched GL probe runs)
+    importlib.import_module("trimesh")  # the meshes need it: imported while a prefetched GL probe runs
 
     info = backends.resolve(job.backend)
     models = open_models(cfg.models)

@@ -13,6 +13,14 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+# Under pytest-xdist (`make test` runs `-n auto`) the workers share the cores:
+# each one's torch (and the pvbench processes its tests start, which inherit
+# the variable) gets its share of them. Two torch jobs that each spin a thread
+# per core on the same cores slow each other several-fold.
+_workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+if _workers > 1:
+    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // _workers)))
+
 
 @pytest.fixture(scope="session")
 def models():

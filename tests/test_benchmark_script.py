@@ -48,24 +48,25 @@ def test_benchmark_script_runs_every_model_and_protocol_and_resumes(tmp_path: Pa
     assert {"protocol", "object", "method", "metric", "value", "ci_low", "ci_high", "seeds"} <= set(headline.columns)
     assert set(headline["method"]) >= {"pvnet", "pvnet-vc", "cos-pvnet"}
 
-    # a second run: the finished models are kept as they are, the results rewritten the same
-    out = _run(ws)
-    assert _digests(models) == first
-    again = pd.read_csv(ws / "results" / "results.csv")
-    cols = ["protocol", "method", "im_id", "add_pass", "proj_pass"]
-    assert again[cols].sort_values(cols).reset_index(drop=True).equals(df[cols].sort_values(cols).reset_index(drop=True))
-    assert "duck:0 done" in out
-
-    # VARIANTS: one model retrained and re-scored, every other model and row (the oracle's too) kept
+    # a second run with VARIANTS: the finished pvnet is kept as it is (its training resumes to nothing) and
+    # re-scored the same, the missing cos-pvnet is retrained and re-scored, every other model and row (the
+    # oracle's too) is kept
     import shutil
 
     shutil.rmtree(models / "cos-pvnet-duck-tiny")
-    _run(ws, VARIANTS="cos-pvnet")
+    out = _run(ws, VARIANTS="pvnet,cos-pvnet")
+    assert "duck:0 done" in out and "pvnet-vc" not in out.split("evaluate")[0]
     redone = _digests(models)
     assert set(redone) == set(first)
     assert {k: v for k, v in redone.items() if k != "cos-pvnet-duck-tiny"} == {
         k: v for k, v in first.items() if k != "cos-pvnet-duck-tiny"}
-    partial = pd.read_csv(ws / "results" / "results.csv")
-    assert len(partial) == len(df) and set(partial["method"]) == METHODS
-    assert "VARIANTS: unknown model 'pvnet-x'" in _run(ws, rc=2, VARIANTS="pvnet-x")
+    again = pd.read_csv(ws / "results" / "results.csv")
+    assert len(again) == len(df) and set(again["method"]) == METHODS
+    cols = ["protocol", "method", "im_id", "add_pass", "proj_pass"]
 
+    def rows(frame: pd.DataFrame) -> pd.DataFrame:
+        kept = frame.loc[~frame["method"].str.startswith("cos-pvnet"), cols]
+        return kept.sort_values(cols).reset_index(drop=True)
+
+    assert rows(again).equals(rows(df))
+    assert "VARIANTS: unknown model 'pvnet-x'" in _run(ws, rc=2, VARIANTS="pvnet-x")

@@ -142,6 +142,7 @@ def _infer_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", default="1,2", help="thread counts to time (1,2)")
     parser.add_argument("--count", type=int, default=30, help="images timed per runtime and thread count (30)")
     parser.add_argument("--no-accuracy", action="store_true", help="time only")
+    parser.add_argument("--accuracy-count", type=int, help="score only the first N images of each protocol (all)")
     parser.add_argument("--calibrate", type=Path, help="int8 calibration dataset (the model's training set)")
     parser.add_argument("--json", type=Path, help="also write the results as JSON")
 
@@ -152,7 +153,7 @@ def _infer_run(args: argparse.Namespace) -> int:
     run(InferBenchOptions(
         model=args.model, protocols=_list(args.protocols) or ("lm",), protocols_dir=args.protocols_dir,
         runtimes=_list(args.runtimes) or (), threads=_ints(args.threads, "--threads", "1,2"), count=args.count,
-        accuracy=not args.no_accuracy, calibrate=args.calibrate, json=args.json,
+        accuracy=not args.no_accuracy, accuracy_count=args.accuracy_count, calibrate=args.calibrate, json=args.json,
     ))
     return 0
 

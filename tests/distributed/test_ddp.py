@@ -40,7 +40,12 @@ def test_two_processes_train_the_weights_of_one(tmp_path):
     assert main(["render", "--objects", "duck", "--occlusion", "0:0.4", "--split", "train", "--count", "8",
                  "--size", "320x240", "--out", str(data), "--no-check"]) == 0
     one, one_thread, two, other = (tmp_path / n for n in ("one", "one-thread", "two", "other"))
-    assert main([*TRAIN, "--data", str(data), "--out", str(one)]) == 0
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)  # the reference runs on two threads (under pytest-xdist a worker has one)
+    try:
+        assert main([*TRAIN, "--data", str(data), "--out", str(one)]) == 0
+    finally:
+        torch.set_num_threads(threads)
     proc = cli(*TRAIN, "--data", str(data), "--out", str(two), "--ddp", "2")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.count("trained pvnet") == 1  # rank 0 reports

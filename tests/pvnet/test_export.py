@@ -219,7 +219,7 @@ def test_bench_infer_times_every_runtime_and_scores_each(trained, tmp_path) -> N
         (protos / name / "duck").symlink_to(data)
     out = tmp_path / "infer.json"
     p = _ok(cli("bench", "infer", "--model", str(models["cos-pvnet"]), "--protocols-dir", str(protos),
-                "--threads", "1", "--count", "2", "--json", str(out)))
+                "--threads", "1", "--count", "2", "--accuracy-count", "5", "--json", str(out)))
     result = json.loads(out.read_text())
     assert [r["runtime"] for r in result["rows"]] == ["torch-fp32", "torch-bf16", "onnx-fp32", "onnx-int8"]
     for r in result["rows"]:
@@ -227,6 +227,11 @@ def test_bench_infer_times_every_runtime_and_scores_each(trained, tmp_path) -> N
         assert r["ms"]["total"] >= r["ms"]["network"] > 0 and r["ms"]["decode"] > 0 and r["tracking_fps"] > 0
     acc = result["accuracy"]
     assert set(acc) == {"torch-fp32", "torch-bf16", "onnx-fp32", "onnx-int8"}
-    assert acc["onnx-fp32"]["lm"]["targets"] == acc["torch-fp32"]["lm"]["targets"] == 12
+    assert acc["onnx-fp32"]["lm"]["targets"] == acc["torch-fp32"]["lm"]["targets"] == 5  # the first 5 of 12
     assert acc["torch-fp32"]["lm"]["add_change"] == 0.0 and acc["torch-fp32"]["keypoint_diff_px_median"] == 0.0
     assert "| onnx-int8 | 1 |" in p.stdout and "lmo ADD(-S) %" in p.stdout
+    from pvbench.benchmark.speed_infer import InferBenchOptions
+
+    for bad, field in (({"count": 0}, "--count"), ({"accuracy_count": 0}, "--accuracy-count")):
+        with pytest.raises(PvbenchError, match=f"{field} must be at least 1, got 0"):
+            InferBenchOptions(model=models["cos-pvnet"], **bad).check()
