@@ -11,6 +11,7 @@
 #
 #   bash scripts/dock_benchmark.sh
 #   ENVS=land EPISODES=4 PVBENCH_WORKSPACE=/tmp/d bash scripts/dock_benchmark.sh   # a smoke run
+#   (TIME_LIMIT: simulated seconds per episode, 60; a shorter limit is another task, for smoke runs only)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
@@ -21,6 +22,7 @@ EPISODES=${EPISODES:-20}
 NOISES=${NOISES:-0.1,0.2,0.3,0.5}
 MODELS=${MODELS:-}
 WORKERS=${WORKERS:-2}
+TIME_LIMIT=${TIME_LIMIT:-60}
 EPISODES_CSV="$PVBENCH_WORKSPACE/results/dock/episodes.csv"
 
 # done ENV ESTIMATOR_LABEL: whether every episode of that run is in the results file
@@ -38,7 +40,7 @@ run() {  # run ENV LABEL ARGS...
   local env=$1 label=$2; shift 2
   if done_already "$env" "$label"; then echo "== $env $label: done"; return; fi
   echo "== $env $label"
-  "$PV" task dock --env "$env" --episodes "$EPISODES" --seed 0 --workers "$WORKERS" "$@"
+  "$PV" task dock --env "$env" --episodes "$EPISODES" --seed 0 --workers "$WORKERS" --time-limit "$TIME_LIMIT" "$@"
 }
 
 for env in ${ENVS//,/ }; do

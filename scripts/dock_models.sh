@@ -11,7 +11,8 @@
 # and none. A finished dataset or model is kept, an interrupted one resumed.
 #
 #   bash scripts/dock_models.sh                      # about 2.5 hours on 2 cores
-#   COUNT=8 PROFILE=tiny EPISODES=2 ENVS=land PVBENCH_WORKSPACE=/tmp/d bash scripts/dock_models.sh   # smoke run
+#   COUNT=8 NEAR_COUNT=4 PROFILE=tiny STEPS=30 VC_STEPS=10 EPISODES=1 ENVS=land NOISES=0.2 TIME_LIMIT=10 \
+#     PVBENCH_WORKSPACE=/tmp/d bash scripts/dock_models.sh     # a smoke run of the script (minutes)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
@@ -21,6 +22,7 @@ COUNT=${COUNT:-600}
 DISTANCE=${DISTANCE:-0.5:3.0}
 PROFILE=${PROFILE:-cpu}
 VC_STEPS=${VC_STEPS:-1500}
+STEPS=${STEPS:-}          # pvnet's and cos-pvnet's steps; empty: the profile's own (a smoke run sets fewer)
 NEAR_COUNT=${NEAR_COUNT:-300}   # 0: the first study's models, without close views (names without -near)
 DATA="$PVBENCH_WORKSPACE/datasets/dock-robot"
 MODELS_DIR="$PVBENCH_WORKSPACE/models"
@@ -51,12 +53,12 @@ train() {  # train OUT ARGS...
 }
 data_args=()
 for p in "${parts[@]}"; do data_args+=(--data "$p"); done
-train "$MODELS_DIR/pvnet-$TAG-$PROFILE" --variant pvnet "${data_args[@]}"
+train "$MODELS_DIR/pvnet-$TAG-$PROFILE" --variant pvnet "${data_args[@]}" ${STEPS:+--steps "$STEPS"}
 train "$MODELS_DIR/pvnet-vc-$TAG-$PROFILE" --variant pvnet-vc "${data_args[@]}" --strategy vc-head \
   --init-from "$MODELS_DIR/pvnet-$TAG-$PROFILE" --steps "$VC_STEPS"
 # the study of the first two before the longest training, so that a stopped run has their rows
 MODELS="$MODELS_DIR/pvnet-$TAG-$PROFILE,$MODELS_DIR/pvnet-vc-$TAG-$PROFILE" \
   EPISODES=${EPISODES:-30} bash scripts/dock_benchmark.sh
-train "$MODELS_DIR/cos-pvnet-$TAG-$PROFILE" --variant cos-pvnet "${data_args[@]}"
+train "$MODELS_DIR/cos-pvnet-$TAG-$PROFILE" --variant cos-pvnet "${data_args[@]}" ${STEPS:+--steps "$STEPS"}
 MODELS="$MODELS_DIR/pvnet-$TAG-$PROFILE,$MODELS_DIR/pvnet-vc-$TAG-$PROFILE,$MODELS_DIR/cos-pvnet-$TAG-$PROFILE" \
   EPISODES=${EPISODES:-30} bash scripts/dock_benchmark.sh
