@@ -30,7 +30,20 @@ def models():
     return open_models()
 
 
+#: The longest test files (their set-ups and tests together, measured on 2 cores), run first: under
+#: pytest-xdist (`--dist loadfile`) a file runs on one worker, and a long file left for last keeps one
+#: worker busy while the other has nothing to do. A scheduling hint only: the order changes no result.
+LONGEST_FIRST = ("test_end_to_end.py", "pvnet/test_export.py", "test_dock_scripts.py", "tasks/test_dock.py",
+                 "test_benchmark_script.py", "pvnet/test_train.py", "distributed/test_ray_render.py")
+
+
+def _file_rank(item) -> int:
+    path = item.nodeid.split("::", 1)[0]
+    return next((i for i, name in enumerate(LONGEST_FIRST) if path == f"tests/{name}"), len(LONGEST_FIRST))
+
+
 def pytest_collection_modifyitems(config, items):
+    items.sort(key=_file_rank)  # stable: the order within each file, and of the other files, is kept
     try:
         import torch
 
