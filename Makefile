@@ -27,9 +27,9 @@ test: $(TEST_STAMP)
 models: $(STAMP)
 	$(VENV)/bin/python -m pvbench.assets.build_models
 
-## regenerate the packaged pretrained encoder (renders 522 images, then about 30 minutes on 2 cores)
+## regenerate the packaged pretrained encoder (renders 522 images, then 30 minutes to 2 hours on 2 cores; resumable)
 encoder: $(STAMP)
-	$(VENV)/bin/pvbench pretrain --out assets/encoders/geometry-w0.5.pt
+	$(VENV)/bin/pvbench pretrain --out assets/encoders/geometry-w0.5.pt --resume
 
 clean:
 	rm -rf $(VENV) workspace .pytest_cache

@@ -55,6 +55,7 @@ __all__ = [
     "encoder_record",
     "load_encoder",
     "load_encoder_file",
+    "partial_path",
     "pretrain",
     "save_encoder",
 ]
@@ -217,6 +218,53 @@ def load_encoder_file(path: str | Path) -> tuple[dict[str, Tensor], dict[str, An
     return {k: v.float() if v.is_floating_point() else v for k, v in obj["state_dict"].items()}, json.loads(obj["meta"])
 
 
+#: Steps between the snapshots a pretraining run resumes from.
+CHECKPOINT_EVERY = 500
+PARTIAL_FORMAT = 1
+
+
+def partial_path(out_path: Path) -> Path:
+    """Where a pretraining run that will write ``out_path`` keeps its snapshot until it is done."""
+    return out_path.with_name(out_path.name + ".partial")
+
+
+def _identity(data: PretextData, config: PretrainConfig) -> dict[str, Any]:
+    """What a snapshot must share with the run that resumes it: the settings (but bf16 autocast, which a
+    machine without native bf16 turns off) and the crops."""
+    settings = {k: v for k, v in config.to_dict().items() if k != "amp"}
+    identity = {"config": settings, "objects": list(data.obj_ids), "crops": len(data.items), "images": len(data.images)}
+    return json.loads(json.dumps(identity, sort_keys=True))  # as a snapshot stores it (tuples as lists)
+
+
+def _save_partial(path: Path, net: nn.Module, opt: torch.optim.Optimizer, rng: np.random.Generator, step: int,
+                  hist: list, seconds: float, identity: dict[str, Any], parts: list[dict[str, Any]]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"format": PARTIAL_FORMAT, "identity": json.dumps(identity, sort_keys=True), "step": step,
+                "parts": json.dumps(parts),
+                "net": net.state_dict(), "opt": opt.state_dict(), "rng": json.dumps(rng.bit_generator.state),
+                "hist": torch.tensor(hist, dtype=torch.float64).reshape(-1, 3), "seconds": seconds}, tmp)
+    tmp.replace(path)
+
+
+def _load_partial(path: Path, identity: dict[str, Any]) -> dict[str, Any]:
+    try:
+        snap = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise PvbenchError(f"{path}: not a readable pretraining snapshot ({exc}); delete it to start again") from exc
+    if not isinstance(snap, dict) or snap.get("format") != PARTIAL_FORMAT:
+        raise PvbenchError(f"{path}: not a pvbench pretraining snapshot (format {PARTIAL_FORMAT}); delete it to start again")
+    theirs = json.loads(snap["identity"])
+    if theirs != identity:
+        diff = sorted(k for k in set(theirs) | set(identity) if theirs.get(k) != identity.get(k))
+        if "config" in diff:
+            a, b = theirs.get("config", {}), identity["config"]
+            diff = [f"{k}: {a.get(k)!r} there, {b.get(k)!r} now" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)] \
+                + [k for k in diff if k != "config"]
+        raise PvbenchError(f"{path}: a pretraining run with other settings or data ({'; '.join(map(str, diff))}); "
+                           "delete it to start again")
+    return snap
+
+
 def pretrain(
     data: PretextData,
     out_path: Path,
@@ -224,21 +272,51 @@ def pretrain(
     log: Callable[[str], None] | None = None,
     threads: int | None = None,
     sources: Sequence[str] = (),
-) -> dict[str, Any]:
-    """Train :class:`PretextNet` on ``data`` and write its encoder to ``out_path``; returns the summary."""
+    resume: bool = False,
+    checkpoint_every: int = CHECKPOINT_EVERY,
+    stop_after: int | None = None,
+) -> dict[str, Any] | None:
+    """Train :class:`PretextNet` on ``data`` and write its encoder to ``out_path``; returns the summary.
+
+    Every ``checkpoint_every`` steps the run saves a snapshot beside
+    ``out_path`` (:func:`partial_path`: weights, optimiser, the batch sampler's
+    random state, the losses); ``resume`` continues from it, and the result is
+    the one an uninterrupted run gives. A snapshot that is there without
+    ``resume``, or of other settings or data, is an error that names it. The
+    snapshot is removed once the encoder is written. A run may resume with
+    bf16 autocast on or off (another machine): the summary then lists its
+    parts. ``stop_after``: save a snapshot after that many steps and return
+    None (a run in parts).
+    """
     if log is None:
         def log(line: str) -> None:
             print(line, flush=True)
     if threads:
         torch.set_num_threads(threads)
+    out_path = Path(out_path)
+    partial = partial_path(out_path)
+    identity = _identity(data, config)
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     net = PretextNet(config.width, len(data.obj_ids))
     opt = torch.optim.Adam(net.parameters(), lr=config.lr)
-    t0 = time.time()
     hist: list[tuple[float, float, float]] = []
+    first, before, parts = 0, 0.0, []
+    if partial.is_file():
+        if not resume:
+            raise PvbenchError(f"{partial}: an unfinished pretraining run is there; --resume continues it "
+                               "(or delete it to start again)")
+        snap = _load_partial(partial, identity)
+        net.load_state_dict(snap["net"])
+        opt.load_state_dict(snap["opt"])
+        rng.bit_generator.state = json.loads(snap["rng"])
+        hist = [tuple(row) for row in snap["hist"].tolist()]
+        first, before, parts = int(snap["step"]), float(snap["seconds"]), json.loads(snap["parts"])
+        log(f"pretrain: resuming {partial} at step {first}/{config.steps}")
+    parts.append({"first_step": first + 1, "last_step": first, "amp": bool(config.amp)})  # this part
+    t0 = time.time()
     net.train()
-    for step in range(config.steps):
+    for step in range(first, config.steps):
         warm = min(1.0, (step + 1) / max(config.warmup_steps, 1))
         lr = config.lr * warm * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * step / config.steps)))
         for g in opt.param_groups:
@@ -252,17 +330,27 @@ def pretrain(
         loss.backward()
         opt.step()
         hist.append(tuple(float(v.detach()) for v in (losses["seg"], losses["depth"], losses["coords"])))
-        if (step + 1) % 200 == 0 or step + 1 == config.steps:
+        done = parts[-1]["last_step"] = step + 1
+        if done % 200 == 0 or done == config.steps:
             a = np.mean(hist[-200:], axis=0)
-            log(f"pretrain step {step + 1}/{config.steps}: seg {a[0]:.4f} depth {a[1]:.4f} coords {a[2]:.4f} "
-                f"({(step + 1) * config.batch_size / (time.time() - t0):.0f} crops/s)")
+            log(f"pretrain step {done}/{config.steps}: seg {a[0]:.4f} depth {a[1]:.4f} coords {a[2]:.4f} "
+                f"({(done - first) * config.batch_size / (time.time() - t0):.0f} crops/s)")
+        stopping = stop_after is not None and done >= stop_after and done < config.steps
+        if done < config.steps and (done % checkpoint_every == 0 or stopping):
+            _save_partial(partial, net, opt, rng, done, hist, before + time.time() - t0, identity, parts)
+        if stopping:
+            return None
     final = np.mean(hist[-200:], axis=0)
     summary = {
         "config": config.to_dict(), "objects": data.obj_ids, "crops": len(data.items), "images": len(data.images),
-        "train_seconds": round(time.time() - t0, 1), "final_losses": dict(zip(("seg", "depth", "coords"), map(float, final))),
+        "train_seconds": round(before + time.time() - t0, 1),
+        "final_losses": dict(zip(("seg", "depth", "coords"), map(float, final))),
         "sources": list(sources), "torch": torch.__version__,
     }
+    if len(parts) > 1:  # a resumed run: its parts' steps and precision
+        summary["parts"] = parts
     save_encoder(net, out_path, summary)
+    partial.unlink(missing_ok=True)
     return summary
 
 

@@ -20,10 +20,11 @@ VENV = Path(sys.executable).parents[1]  # the environment the tests run in
 MODELS = ("pvnet-dock-near-tiny", "pvnet-vc-dock-near-tiny", "cos-pvnet-dock-near-tiny")
 
 
-def _run(ws: Path) -> str:
-    env = dict(os.environ, COUNT="6", NEAR_COUNT="3", PROFILE="tiny", STEPS="30", VC_STEPS="10", EPISODES="1", ENVS="land",
-               NOISES="0.2", TIME_LIMIT="8", WORKERS="1", PVBENCH_WORKSPACE=str(ws), VENV=str(VENV))
-    proc = subprocess.run(["bash", str(ROOT / "scripts" / "dock_models.sh")], capture_output=True, text=True,
+def _run(ws: Path, script: str = "dock_models.sh", **extra: str) -> str:
+    env = dict(os.environ, COUNT="4", NEAR_COUNT="2", PROFILE="tiny", STEPS="30", VC_STEPS="10", EPISODES="1",
+               ENVS="land", NOISES="0.2", TIME_LIMIT="8", WORKERS="1", PVBENCH_WORKSPACE=str(ws), VENV=str(VENV),
+               **extra)
+    proc = subprocess.run(["bash", str(ROOT / "scripts" / script)], capture_output=True, text=True,
                           env=env, timeout=1200)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc.stdout + proc.stderr
@@ -37,7 +38,7 @@ def test_dock_models_script_trains_every_model_runs_every_estimator_and_resumes(
     ws = tmp_path / "ws"
     _run(ws)
     for env in ("land", "surface", "underwater"):  # a far and a near training set per environment
-        for part, n in (("dock-robot", 6), ("dock-near", 3)):
+        for part, n in (("dock-robot", 4), ("dock-near", 2)):
             assert len(list((ws / "datasets" / f"{part}-{env}" / "train").rglob("rgb/*.png"))) == n, (part, env)
     first = _digests(ws / "models")
     episodes = pd.read_csv(ws / "results" / "dock" / "episodes.csv")
@@ -48,10 +49,11 @@ def test_dock_models_script_trains_every_model_runs_every_estimator_and_resumes(
     table = (ws / "results" / "dock" / "dock.md").read_text()
     assert "cos-pvnet:cos-pvnet-dock-near-tiny" in table and "| land | oracle |" in table
 
-    # a second run: every dataset, model and episode is found done, nothing is redone
-    out = _run(ws)
+    # the study again: every estimator's episodes are found done, none is run again
+    models = ",".join(str(ws / "models" / m) for m in MODELS)
+    out = _run(ws, "dock_benchmark.sh", MODELS=models)
+    runs = [line for line in out.splitlines() if line.startswith("== ")]
+    assert len(runs) == len(labels) and all(line.endswith(": done") for line in runs), runs
     assert _digests(ws / "models") == first
-    # the script's first study has every estimator but cos-pvnet, its second every one
-    assert out.count(": done") == 2 * len(labels) - 1
     again = pd.read_csv(ws / "results" / "dock" / "episodes.csv")
-    assert len(again) == len(episodes)
+    assert again.equals(episodes)

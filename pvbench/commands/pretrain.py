@@ -35,6 +35,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--count", type=int, default=DATA_COUNT, help=f"images to render without --data ({DATA_COUNT})")
     parser.add_argument("--workers", type=int, default=2, help="render workers (2)")
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's)")
+    parser.add_argument("--amp", default="auto", choices=("auto", "bf16", "none"),
+                        help="bf16 autocast: auto uses it where the CPU has native bf16 (auto)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the unfinished run that left OUT.partial (a snapshot every 500 steps)")
 
 
 PRETRAIN_OBJECTS = "ape,can,cat,driller,duck,eggbox,glue,holepuncher"
@@ -64,12 +68,17 @@ def run(args: argparse.Namespace) -> int:
 
     if args.steps < 1 or args.batch_size < 1:
         raise PvbenchError("--steps and --batch-size must be positive")
+    import torch
+
+    from pvbench.pvnet.device import resolve_amp
+
     config = PretrainConfig(width=args.width, crop=CropSpec(args.crop, args.object_fraction), steps=args.steps,
-                            batch_size=args.batch_size, seed=args.seed)
+                            batch_size=args.batch_size, seed=args.seed,
+                            amp=resolve_amp(args.amp, torch.device("cpu")))
     data_dir = args.data if args.data is not None else _render_default(args.count, args.workers)
     out = args.out or root() / "encoders" / f"geometry-w{args.width:g}.pt"
     data = PretextData(data_dir, args.split, config)
     print(f"pretrain: {len(data.items)} object crops from {len(data.images)} images of {data_dir}", flush=True)
-    summary = pretrain(data, Path(out), config, threads=args.threads, sources=[str(data_dir)])
+    summary = pretrain(data, Path(out), config, threads=args.threads, sources=[str(data_dir)], resume=args.resume)
     print(f"pretrain: encoder -> {out} ({summary['train_seconds']:.0f} s; final {summary['final_losses']})")
     return 0

@@ -31,6 +31,7 @@ from pvbench.pvnet.pretrain import (
     PretrainConfig,
     encoder_record,
     load_encoder,
+    partial_path,
     pretrain,
 )
 from pvbench.pvnet.registry import create_model
@@ -258,6 +259,35 @@ def test_pretrain_writes_an_encoder_every_variant_loads(duck_root, tmp_path) -> 
     del net
 
 
+def test_pretrain_in_parts_gives_the_uninterrupted_encoder(duck_root, tmp_path) -> None:
+    import dataclasses
+
+    def quiet(line: str) -> None:
+        pass
+
+    cfg = PretrainConfig(width=0.25, crop=CropSpec(32, 0.6), steps=4, batch_size=2, min_visible_pixels=20, amp=False)
+    data = PretextData(duck_root, "train", cfg)
+    whole, parts = tmp_path / "whole.pt", tmp_path / "parts.pt"
+    assert pretrain(data, whole, cfg, log=quiet)["config"]["steps"] == 4 and not partial_path(whole).exists()
+    assert pretrain(data, parts, cfg, log=quiet, stop_after=2) is None
+    assert partial_path(parts).is_file() and not parts.exists()
+    with pytest.raises(PvbenchError, match="unfinished pretraining run is there; --resume continues it"):
+        pretrain(data, parts, cfg, log=quiet)
+    with pytest.raises(PvbenchError, match="other settings or data .*lr: 0.001 there, 0.002 now"):
+        pretrain(data, parts, dataclasses.replace(cfg, lr=2e-3), log=quiet, resume=True)
+    summary = pretrain(data, parts, cfg, log=quiet, resume=True)
+    assert not partial_path(parts).exists()
+    a, b = (torch.load(p, weights_only=True)["state_dict"] for p in (whole, parts))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert summary["parts"] == [{"first_step": 1, "last_step": 2, "amp": False},
+                                {"first_step": 3, "last_step": 4, "amp": False}]
+    # a snapshot every checkpoint_every steps; a corrupt one is named
+    assert pretrain(data, tmp_path / "c.pt", cfg, log=quiet, checkpoint_every=1, stop_after=1) is None
+    partial_path(tmp_path / "c.pt").write_bytes(b"junk")
+    with pytest.raises(PvbenchError, match=r"c\.pt\.partial: not a readable pretraining snapshot"):
+        pretrain(data, tmp_path / "c.pt", cfg, log=quiet, resume=True)
+
+
 def test_encoder_record_errors(tmp_path) -> None:
     assert encoder_record("") is None
     with pytest.raises(PvbenchError, match="not found"):
@@ -293,9 +323,10 @@ def test_pretrain_command(duck_root, tmp_path, capsys) -> None:
 
     out = tmp_path / "enc.pt"
     assert main(["pretrain", "--data", str(duck_root), "--steps", "2", "--batch-size", "2", "--width", "0.25",
-                 "--crop", "32", "--out", str(out)]) == 0
+                 "--crop", "32", "--out", str(out), "--amp", "none", "--resume"]) == 0  # nothing to resume: a new run
     state = torch.load(out, weights_only=True)
     assert state["format"] == 1 and json.loads(state["meta"])["config"]["steps"] == 2
+    assert json.loads(state["meta"])["config"]["amp"] is False
     assert main(["pretrain", "--data", str(duck_root), "--steps", "0", "--out", str(out)]) != 0
     assert "--steps and --batch-size must be positive" in capsys.readouterr().err
 
