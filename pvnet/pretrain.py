@@ -238,6 +238,7 @@ def _identity(data: PretextData, config: PretrainConfig) -> dict[str, Any]:
 
 def _save_partial(path: Path, net: nn.Module, opt: torch.optim.Optimizer, rng: np.random.Generator, step: int,
                   hist: list, seconds: float, identity: dict[str, Any], parts: list[dict[str, Any]]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     torch.save({"format": PARTIAL_FORMAT, "identity": json.dumps(identity, sort_keys=True), "step": step,
                 "parts": json.dumps(parts),

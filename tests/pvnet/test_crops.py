@@ -267,7 +267,7 @@ def test_pretrain_in_parts_gives_the_uninterrupted_encoder(duck_root, tmp_path) 
 
     cfg = PretrainConfig(width=0.25, crop=CropSpec(32, 0.6), steps=4, batch_size=2, min_visible_pixels=20, amp=False)
     data = PretextData(duck_root, "train", cfg)
-    whole, parts = tmp_path / "whole.pt", tmp_path / "parts.pt"
+    whole, parts = tmp_path / "whole.pt", tmp_path / "new" / "folder" / "parts.pt"  # folders made as needed
     assert pretrain(data, whole, cfg, log=quiet)["config"]["steps"] == 4 and not partial_path(whole).exists()
     assert pretrain(data, parts, cfg, log=quiet, stop_after=2) is None
     assert partial_path(parts).is_file() and not parts.exists()
