@@ -75,7 +75,9 @@ def _share_cores(workers: int) -> None:
 
 def _init(run: DockRun) -> None:
     global _WORLD
-    _activate(run.backend)
+    from pvbench.render import backends
+
+    backends.activate(run.backend)  # resolved (probed) once, by run_dock
     if run.workers > 1:
         _share_cores(min(run.workers, run.episodes))
     _WORLD = DockWorld(run.config, render=run.needs_render)
@@ -92,6 +94,9 @@ def run_dock(run: DockRun, progress=None) -> list[dict]:
     if run.estimator not in ("truth", "oracle", "none") and not (Path(run.estimator) / "checkpoint.pt").is_file():
         raise PvbenchError(f"--estimator {run.estimator!r}: expected truth, oracle, none or a trained model folder "
                            f"(with checkpoint.pt)")
+    from pvbench.render import backends
+
+    run = replace(run, backend=backends.resolve(run.backend)["backend"])  # one probe, before any worker starts
     tasks = [(run, e) for e in range(run.episodes)]
     rows: list[dict] = []
     if run.workers == 1:
