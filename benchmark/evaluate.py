@@ -46,15 +46,20 @@ def score(R_e, t_e, T_g: np.ndarray, K: np.ndarray, pts: np.ndarray, diameter: f
     """Every error and pass flag of one estimate (``R_e`` None: no pose)."""
     if R_e is None:
         return {"pose_found": False, "add_m": np.nan, "adds_m": np.nan, "addss_m": np.nan, "proj_px": np.nan,
-                "re_deg": np.nan, "te_m": np.nan, "add_pass": False, "proj_pass": False, "cm5deg_pass": False}
+                "re_deg": np.nan, "te_m": np.nan, "add_pass": False, "proj_pass": False, "cm5deg_pass": False,
+                "depth_err_rel": np.nan, "addss_true_t_m": np.nan, "addss_true_r_m": np.nan}
     R_g, t_g = T_g[:3, :3], T_g[:3, 3]
     e_add = metrics.add(R_e, t_e, R_g, t_g, pts)
     e_adi = metrics.adi(R_e, t_e, R_g, t_g, pts)
     e = e_adi if symmetric else e_add
     p = metrics.proj(R_e, t_e, R_g, t_g, K, pts)
     r, t = metrics.re(R_e, R_g), metrics.te(t_e, t_g)
+    scored = metrics.adi if symmetric else metrics.add
     return {"pose_found": True, "add_m": e_add, "adds_m": e_adi, "addss_m": e, "proj_px": p, "re_deg": r, "te_m": t,
-            "add_pass": metrics.add_pass(e, diameter), "proj_pass": metrics.proj_pass(p), "cm5deg_pass": metrics.cm_deg_pass(t, r)}
+            "add_pass": metrics.add_pass(e, diameter), "proj_pass": metrics.proj_pass(p), "cm5deg_pass": metrics.cm_deg_pass(t, r),
+            # where the error lies: each half of the estimate alone, the other half true
+            "depth_err_rel": float((np.asarray(t_e, np.float64)[2] - t_g[2]) / t_g[2]),
+            "addss_true_t_m": scored(R_e, t_g, R_g, t_g, pts), "addss_true_r_m": scored(R_g, t_e, R_g, t_g, pts)}
 
 
 def _overlay(rgb, K, T_gt, T_pred, corners) -> bytes:

@@ -21,6 +21,12 @@ the model's training seed, ``model_notes`` where its training departs from its
 papers (a table footnote). Older rows read with ``pose_accepted = pose_found``
 (their only poses were accepted ones), an empty ``filter`` and ``method`` (the
 tables then label by variant, as before) and no seed.
+
+Format 4 added :data:`FORMAT_4_COLUMNS`, which say where a pose's error lies:
+the signed relative depth error, and the scored error of each half of the
+estimate with the other half true (the estimated rotation at the true
+translation, the estimated translation with the true rotation). Older rows
+read with them empty; the tables show "-" for such rows.
 """
 
 from __future__ import annotations
@@ -34,9 +40,9 @@ import pandas as pd
 from pvbench.dataset.atomic import atomic_write_text
 from pvbench.errors import PvbenchError
 
-RESULTS_FORMAT = 3
+RESULTS_FORMAT = 4
 #: The formats :func:`read_results` reads.
-READABLE_FORMATS = (1, 2, 3)
+READABLE_FORMATS = (1, 2, 3, 4)
 
 #: Columns and their meaning.
 COLUMNS: dict[str, str] = {
@@ -80,12 +86,19 @@ COLUMNS: dict[str, str] = {
     "method": "the label in the tables: variant, variant/filter (another filter), variant+strategy (another training)",
     "train_seed": "the model's training seed (empty for the oracle)",
     "model_notes": "where the model's training departs from its papers ('; '-separated), e.g. no ImageNet weights",
+    "depth_err_rel": "(estimated - true) distance along the optical axis, over the true one (signed; empty without a pose)",
+    "addss_true_t_m": "the scored error (ADD(-S), m) of the estimated rotation at the true translation",
+    "addss_true_r_m": "the scored error (ADD(-S), m) of the estimated translation with the true rotation",
 }
 
 #: The columns format 1 lacks.
 FORMAT_2_COLUMNS: tuple[str, ...] = ("reference", "R_est", "t_est_m", "time_s")
 #: The columns formats 1 and 2 lack.
 FORMAT_3_COLUMNS: tuple[str, ...] = ("pose_accepted", "filter", "method", "train_seed", "model_notes")
+#: The columns formats 1 to 3 lack.
+FORMAT_4_COLUMNS: tuple[str, ...] = ("depth_err_rel", "addss_true_t_m", "addss_true_r_m")
+#: Every column some older format lacks.
+NEWER_COLUMNS: tuple[str, ...] = FORMAT_2_COLUMNS + FORMAT_3_COLUMNS + FORMAT_4_COLUMNS
 _TEXT_COLUMNS = ("reason", "reference", "R_est", "t_est_m", "filter", "method", "model_notes")
 
 
@@ -129,7 +142,7 @@ def read_results(path: str | Path) -> pd.DataFrame:
         df = pd.read_csv(path, keep_default_na=True)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise PvbenchError(f"{path}: not a readable results CSV ({exc})") from None
-    missing = [c for c in COLUMNS if c not in df.columns and c not in FORMAT_2_COLUMNS + FORMAT_3_COLUMNS]
+    missing = [c for c in COLUMNS if c not in df.columns and c not in NEWER_COLUMNS]
     if missing:
         raise PvbenchError(f"{path}: missing columns {', '.join(missing)}; expected the columns pvbench evaluate writes")
     try:
@@ -142,18 +155,19 @@ def read_results(path: str | Path) -> pd.DataFrame:
             f"{path}: results format {formats} (pvbench {versions}) is not one this pvbench "
             f"reads ({', '.join(map(str, READABLE_FORMATS))}); re-run `pvbench evaluate`"
         )
-    for version, added in ((2, FORMAT_2_COLUMNS), (3, FORMAT_3_COLUMNS)):
+    for version, added in ((2, FORMAT_2_COLUMNS), (3, FORMAT_3_COLUMNS), (4, FORMAT_4_COLUMNS)):
         lacking = [c for c in added if c not in df.columns]
         if lacking and max(formats) >= version:
             raise PvbenchError(f"{path}: results format {max(formats)} without the columns {', '.join(lacking)}")
-    newer = [c for c in FORMAT_2_COLUMNS + FORMAT_3_COLUMNS if c not in df.columns]
+    newer = [c for c in NEWER_COLUMNS if c not in df.columns]
     for c in newer:
         df[c] = np.nan
     old = pd.to_numeric(df["results_format"], errors="coerce") == 1
     for c in _TEXT_COLUMNS:
         df[c] = df[c].astype(object).where(df[c].notna(), "").astype(str)
     df["time_s"] = pd.to_numeric(df["time_s"], errors="coerce")
-    df["train_seed"] = pd.to_numeric(df["train_seed"], errors="coerce")
+    for c in ("train_seed", *FORMAT_4_COLUMNS):
+        df[c] = pd.to_numeric(df[c], errors="coerce")
     unset = old & (df["reference"] == "")
     if unset.any():
         df.loc[unset, "reference"] = df.loc[unset, "protocol"].map(_registered_reference)

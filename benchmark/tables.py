@@ -410,6 +410,49 @@ def diagnostics_table(df: pd.DataFrame, protocol: str) -> Table:
                   "Wilcoxon signed-rank test on those pairs."], long)
 
 
+def errors_table(df: pd.DataFrame, protocol: str) -> Table:
+    """Where ADD(-S) fails: the rotation or the translation, and the depth's share of it.
+
+    Per method: the ADD(-S) pass rate; the same test of the estimated rotation
+    at the true translation and of the estimated translation with the true
+    rotation (a method that passes far more often with the true translation
+    fails on where it puts the object, not on how it turns it); the median
+    signed and absolute depth errors (% of the true distance) with 95%
+    bootstrap CIs. A target without a pose fails every test and has no depth
+    error. Rows of a results file older than format 4 show "-".
+    """
+    sub = df[df["protocol"] == protocol]
+    header = ["method", "targets", "ADD(-S) %", "rotation alone (true t) %", "translation alone (true R) %",
+              "median depth error %", "median absolute depth error %"]
+    rows, long = [], []
+    for m in _methods(sub):
+        s = sub[sub["method"] == m]
+        found = s["pose_found"].to_numpy(bool)
+        limit = 0.1 * s["diameter_m"].to_numpy(np.float64)
+        rec = {"protocol": protocol, "method": m, "targets": len(s), "add": 100 * float(s["add_pass"].mean())}
+        known = bool((pd.to_numeric(s["results_format"], errors="coerce") >= 4).all())
+        cells = [m, str(len(s)), f"{rec['add']:.1f}"]
+        for col, key in (("addss_true_t_m", "rotation_alone"), ("addss_true_r_m", "translation_alone")):
+            err = s[col].to_numpy(np.float64)
+            rec[key] = 100 * float(np.mean(found & (err < limit))) if known and len(s) else np.nan
+            cells.append("-" if np.isnan(rec[key]) else f"{rec[key]:.1f}")
+        depth = 100 * s["depth_err_rel"].to_numpy(np.float64)
+        depth = depth[np.isfinite(depth)]
+        for stat, key, name in ((np.median, "depth", "signed"), (None, "abs_depth", "abs")):
+            x = depth if stat is not None else np.abs(depth)
+            v, lo, hi = _bootstrap_stat(x, np.median, _seed(protocol, "depth", name, m))
+            rec.update({key: v, f"{key}_lo": lo, f"{key}_hi": hi})
+            cells.append("-" if np.isnan(v) else f"{v:+.2f} [{lo:+.2f}, {hi:+.2f}]" if stat is not None
+                         else f"{v:.2f} [{lo:.2f}, {hi:.2f}]")
+        rows.append(cells)
+        long.append(rec)
+    return Table(f"{protocol}-errors", f"{protocol}: where ADD(-S) fails (rotation or translation)", header, rows,
+                 ["rotation alone: the estimated rotation at the true translation, scored as ADD(-S) (< 0.1 d); "
+                  "translation alone: the estimated translation with the true rotation; a target without a pose fails both.",
+                  "depth error: (estimated - true) distance along the optical axis, % of the true one, over the targets "
+                  "with a pose; median with a 95% bootstrap CI; positive: placed too far."], long)
+
+
 def occlusion_table(df: pd.DataFrame, protocol: str) -> tuple[Table, pd.DataFrame]:
     sub = df[df["protocol"] == protocol].copy()
     labels = [f"{lo:.1f}-{min(hi, 1.0):.1f}" for lo, hi in zip(OCCLUSION_BINS[:-1], OCCLUSION_BINS[1:])]
@@ -519,6 +562,7 @@ def build(results: pd.DataFrame, out: Path, protocol_refs: dict[str, str | None]
             if paired is not None:
                 emit(paired)
         emit(diagnostics_table(df, protocol))
+        emit(errors_table(df, protocol))
         occ, occ_data = occlusion_table(df, protocol)
         emit(occ)
         if not occ_data.empty:

@@ -62,6 +62,8 @@ def test_tables_have_every_method_object_and_protocol(workspace):
     index = (workspace / "results" / "index.md").read_text()
     assert "## Protocol `lm`" in index and "## Protocol `lmo`" in index and "## Speed" in index
     assert "reported: OURS=pvnet-vc (robot T.IV)" in (tables / "lmo-add.md").read_text()
+    # where ADD(-S) fails: the oracle passes with either half of its pose alone
+    assert "| oracle | 8 | 100.0 | 100.0 | 100.0 |" in (tables / "lm-errors.md").read_text()
     figures = workspace / "results" / "figures"
     for f in ("lm-curves.png", "lmo-occlusion.png", "lm-overlays.png"):
         assert (figures / f).stat().st_size > 1000, f

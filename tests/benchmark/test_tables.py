@@ -32,7 +32,7 @@ def test_tables_structure_and_byte_identical(tmp_path):
     assert "100.0 [100.0, 100.0]" in md  # the oracle
     lm2d = (tmp_path / "a" / "tables" / "lm-proj2d.md").read_text()
     assert "reported: BB8 (robot T.I)" in lm2d and "98.12" in lm2d  # duck, OURS, Table I
-    for f in ("lm-add-mcnemar.md", "lmo-occlusion.md", "lmo-auc.md", "speed.md", "lmo-add.tex", "lmo-add.csv"):
+    for f in ("lm-add-mcnemar.md", "lmo-errors.md", "lmo-occlusion.md", "lmo-auc.md", "speed.md", "lmo-add.tex", "lmo-add.csv"):
         assert (tmp_path / "a" / "tables" / f).is_file(), f
     assert (tmp_path / "a" / "figures" / "lmo-occlusion.png").stat().st_size > 1000
     assert "## Protocol `lmo`" in (tmp_path / "a" / "index.md").read_text()
@@ -90,6 +90,36 @@ def test_diagnostics_table_medians_and_paired_test():
     assert rec["cos-pvnet"]["kp_median"] > 20.0  # the missing quarter counts as infinitely far
     assert rec["cos-pvnet"]["kp_change_vs_pvnet"] == 0.0 or np.isnan(rec["cos-pvnet"]["kp_change_vs_pvnet"])
     assert rows["oracle"][5] == "-" and rows["pvnet"][6] == "-"
+
+
+def test_errors_table_splits_add_into_rotation_and_translation():
+    """Planted errors: a method that fails only on depth passes with the true translation, not with the true rotation."""
+    from pvbench.benchmark.tables import _method_column, errors_table
+
+    df = fake_results()
+    lm = df["protocol"] == "lm"
+    n = int((lm & (df["variant"] == "pvnet")).sum())
+    pv = lm & (df["variant"] == "pvnet")
+    # pvnet: every rotation good (1 mm alone), every depth 5% too far (3.5 cm at 0.7 m, over 0.1 d = 1 cm)
+    df.loc[pv, ["addss_true_t_m", "addss_true_r_m", "depth_err_rel", "add_pass"]] = [0.001, 0.035, 0.05, False]
+    vc = lm & (df["variant"] == "pvnet-vc")
+    # pvnet-vc: half without a pose, the others with depth errors -1% .. +1% and a good pose
+    df.loc[vc, "pose_found"] = np.arange(n) % 2 == 0
+    df.loc[vc, ["addss_true_t_m", "addss_true_r_m", "add_pass"]] = [0.001, 0.002, True]
+    df.loc[vc, "add_pass"] = df.loc[vc, "pose_found"]
+    df.loc[vc, "depth_err_rel"] = np.where(np.arange(n) % 2 == 0, np.linspace(-0.01, 0.01, n), np.nan)
+    table = errors_table(_method_column(df), "lm")
+    rows = {r[0]: r for r in table.rows}
+    assert rows["pvnet"][2:5] == ["0.0", "100.0", "0.0"]
+    assert rows["pvnet"][5] == "+5.00 [+5.00, +5.00]" and rows["pvnet"][6] == "5.00 [5.00, 5.00]"
+    assert rows["pvnet-vc"][2:5] == ["50.0", "50.0", "50.0"]  # a target without a pose fails every test
+    rec = {r["method"]: r for r in table.long}
+    assert abs(rec["pvnet-vc"]["depth"]) < 0.05 and 0.4 < rec["pvnet-vc"]["abs_depth"] < 0.6
+    # an older results file has no such columns: "-", not zeros
+    old = fake_results().assign(results_format=3)
+    old[["depth_err_rel", "addss_true_t_m", "addss_true_r_m"]] = np.nan
+    rows = {r[0]: r for r in errors_table(_method_column(old), "lm").rows}
+    assert rows["pvnet"][3:] == ["-", "-", "-", "-"]
 
 
 def test_a_model_departing_from_its_papers_gets_a_footnote(tmp_path):
