@@ -1,42 +1,65 @@
-"""Probe: is the depth bias under occlusion the crop's placement or the network?
+"""Probe: where the depth bias under occlusion comes from: the crop's placement, or the voting?
 
-For each protocol, scores the model with 1 to 4 crop passes placed as the
-predictor places them, and with the first crop placed by the true pose
-(``prior``), at the true scale and at 0.93 / 1.07 of it (the true pose moved
-along its line of sight). Prints ADD(-S), 2D projection and the median signed
-and absolute depth errors per configuration.
+``crops``: the model with 1 to 4 crop passes placed as the predictor places
+them, and with the first crop placed by the true pose (``prior``), at the true
+scale and at 0.93 / 1.07 of it (the true pose moved along its line of sight).
+``voting``: the same network with seven voting configurations. Prints, per
+protocol and configuration, ADD(-S), 2D projection, the median keypoint error
+and the median signed and absolute depth errors.
 
-usage: .venv/bin/python scripts/experiments/depth_bias.py MODEL_DIR PROTOCOLS_DIR OBJECT PROTOCOLS
-   e.g. .venv/bin/python scripts/experiments/depth_bias.py workspace/cpu-benchmark/models/pvnet-duck-cpu \
+usage: .venv/bin/python scripts/experiments/depth_bias.py crops|voting MODEL_DIR PROTOCOLS_DIR OBJECT PROTOCOLS
+   e.g. .venv/bin/python scripts/experiments/depth_bias.py crops workspace/cpu-benchmark/models/pvnet-duck-cpu \\
             workspace/cpu-benchmark/protocols duck lmo,lm
 """
+import dataclasses
 import sys
+
 import numpy as np
 import torch
+
 from pvbench.benchmark.evaluate import model_points, score
 from pvbench.dataset.reader import BopDataset
 from pvbench.pvnet.predict import Predictor
+from pvbench.pvnet.voting import VotingConfig
+
 torch.set_num_threads(1)
-model, root, obj = sys.argv[1], sys.argv[2], sys.argv[3]
-confs = {"default (2 crops)": (2, None), "1 crop": (1, None), "3 crops": (3, None), "4 crops": (4, None),
-         "GT-placed, 1 crop": (1, 1.0), "GT-placed, 2 crops": (2, 1.0),
-         "GT centre, scale x0.93, 1 crop": (1, 0.93), "GT centre, scale x1.07, 1 crop": (1, 1.07)}
-for proto in sys.argv[4].split(","):
+what, model, root, obj, protocols = sys.argv[1:6]
+d = VotingConfig()
+# name -> (Predictor keyword arguments, prior scale: None for no prior, else the true pose's scale)
+if what == "crops":
+    confs = {"default (2 crops)": ({}, None), "1 crop": ({"second_passes": 1}, None),
+             "3 crops": ({"second_passes": 3}, None), "4 crops": ({"second_passes": 4}, None),
+             "GT-placed, 1 crop": ({"second_passes": 1}, 1.0), "GT-placed, 2 crops": ({}, 1.0),
+             "GT centre, scale x0.93, 1 crop": ({"second_passes": 1}, 0.93),
+             "GT centre, scale x1.07, 1 crop": ({"second_passes": 1}, 1.07)}
+elif what == "voting":
+    confs = {name: ({"voting": dataclasses.replace(d, **kw)}, None) for name, kw in (
+        ("default", {}), ("refine 0", {"refine_iterations": 0}), ("power 0", {"refine_distance_power": 0.0}),
+        ("power 3", {"refine_distance_power": 3.0}), ("power 4", {"refine_distance_power": 4.0}),
+        ("inlier .995", {"inlier_threshold": 0.995}), ("inlier .98", {"inlier_threshold": 0.98}))}
+else:
+    sys.exit(f"unknown probe {what!r}: crops or voting")
+for proto in protocols.split(","):
     ds = BopDataset(f"{root}/{proto}/{obj}", "test")
     samples = [(lab, ds.load(lab, depth=False)) for lab in ds.labels]
-    for name, (n, gt) in confs.items():
-        p = Predictor(model, device="cpu", second_passes=n)
+    for name, (kwargs, gt_scale) in confs.items():
+        p = Predictor(model, device="cpu", **kwargs)
         out = []
         for lab, s in samples:
             for gt_id, t in enumerate(lab.targets):
                 info = ds.models.info(t.obj_id)
                 pts = model_points(np.asarray(ds.models.mesh(t.obj_id).vertices, np.float64))
                 prior = None
-                if gt is not None:
-                    T = t.T_m2c.copy(); T[:3, 3] = T[:3, 3] / gt  # farther/closer along the ray: crop scale x gt
+                if gt_scale is not None:  # the true pose moved along its line of sight: the crop's scale x gt_scale
+                    T = t.T_m2c.copy()
+                    T[:3, 3] = T[:3, 3] / gt_scale
                     prior = {t.obj_id: T}
                 pred = {q.obj_id: q for q in p.predict(s.rgb, lab.camera, prior=prior)}[t.obj_id]
-                out.append(score(pred.R, pred.t, t.T_m2c, lab.camera.K, pts, info.diameter, info.symmetric))
-        d = np.array([x["depth_err_rel"] for x in out])
-        print(f"{proto} {name:32s} ADD {100*np.mean([x['add_pass'] for x in out]):5.1f}  2D {100*np.mean([x['proj_pass'] for x in out]):5.1f}  "
-              f"depth med {100*np.nanmedian(d):+.2f}%  |depth| {100*np.nanmedian(np.abs(d)):.2f}%", flush=True)
+                sc = score(pred.R, pred.t, t.T_m2c, lab.camera.K, pts, info.diameter, info.symmetric)
+                err = np.linalg.norm(pred.keypoints - ds.keypoints_2d(lab, gt_id, len(pred.keypoints) - 1), axis=1)
+                sc["kp"] = float(np.nanmean(err)) if np.isfinite(err).any() else np.nan
+                out.append(sc)
+        dd = np.array([x["depth_err_rel"] for x in out])
+        print(f"{proto} {name:32s} ADD {100 * np.mean([x['add_pass'] for x in out]):5.1f}  "
+              f"2D {100 * np.mean([x['proj_pass'] for x in out]):5.1f}  kp {np.nanmedian([x['kp'] for x in out]):.2f}  "
+              f"depth med {100 * np.nanmedian(dd):+.2f}%  |depth| {100 * np.nanmedian(np.abs(dd)):.2f}%", flush=True)
