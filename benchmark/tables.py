@@ -438,12 +438,10 @@ def errors_table(df: pd.DataFrame, protocol: str) -> Table:
             cells.append("-" if np.isnan(rec[key]) else f"{rec[key]:.1f}")
         depth = 100 * s["depth_err_rel"].to_numpy(np.float64)
         depth = depth[np.isfinite(depth)]
-        for stat, key, name in ((np.median, "depth", "signed"), (None, "abs_depth", "abs")):
-            x = depth if stat is not None else np.abs(depth)
+        for key, name, x, f in (("depth", "signed", depth, "+.2f"), ("abs_depth", "abs", np.abs(depth), ".2f")):
             v, lo, hi = _bootstrap_stat(x, np.median, _seed(protocol, "depth", name, m))
             rec.update({key: v, f"{key}_lo": lo, f"{key}_hi": hi})
-            cells.append("-" if np.isnan(v) else f"{v:+.2f} [{lo:+.2f}, {hi:+.2f}]" if stat is not None
-                         else f"{v:.2f} [{lo:.2f}, {hi:.2f}]")
+            cells.append("-" if np.isnan(v) else f"{v:{f}} [{lo:{f}}, {hi:{f}}]")
         rows.append(cells)
         long.append(rec)
     return Table(f"{protocol}-errors", f"{protocol}: where ADD(-S) fails (rotation or translation)", header, rows,

@@ -37,7 +37,6 @@ for proto in protos:
             ys, xs = np.nonzero(vis)
             c = np.array([xs.mean(), ys.mean()])
             pm = pred.mask
-            H, W = pm.shape
             def inside(m, q):
                 x, y = int(round(q[0])), int(round(q[1]))
                 return 0 <= x < m.shape[1] and 0 <= y < m.shape[0] and bool(m[y, x])
@@ -51,7 +50,7 @@ for proto in protos:
                 if n < 1 or not np.all(np.isfinite(e[k])):
                     continue
                 u = d / n
-                r = float(e[k] @ u); tg = float(abs(e[k] @ np.array([-u[1], u[0]])))
+                r, tg = float(e[k] @ u), float(abs(e[k] @ np.array([-u[1], u[0]])))
                 (rad_in if kin_gt[k] else rad_out).append(r)
                 (tan_in if kin_gt[k] else tan_out).append(tg)
             cen = gt2d[0]
@@ -68,7 +67,8 @@ for proto in protos:
             v2 = valid & kin_pred
             res["drop_out"].append(solve(pred.covariances, v2 if v2.sum() >= 5 else valid))
             for f in (4, 16):
-                cv = pred.covariances.copy(); cv[~kin_pred] *= f
+                cv = pred.covariances.copy()
+                cv[~kin_pred] *= f
                 res[f"inflate{f}"].append(solve(cv, valid))
             v3 = valid & kin_gt
             res["gtmask_drop"].append(solve(pred.covariances, v3 if v3.sum() >= 5 else valid))
