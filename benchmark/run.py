@@ -152,7 +152,7 @@ def _check_filters(pixel_filter: str | None, also: Sequence[str]) -> tuple[str |
 
 
 def _predictors(folder: Path, device: str | None, pixel_filter: str | None, also: tuple[str, ...],
-                pipeline: str = "auto") -> list:
+                pipeline: str = "auto", first_pass_mask: str = "all") -> list:
     """The model's predictor: its own filter (or ``pixel_filter``), plus the ablation filters it supports,
     all voting on one network run per image.
 
@@ -161,15 +161,16 @@ def _predictors(folder: Path, device: str | None, pixel_filter: str | None, also
     """
     ckpt = folder / "checkpoint.pt"
     stamp = (ckpt.stat().st_mtime_ns, ckpt.stat().st_size) if ckpt.is_file() else None
-    return [_predictor(folder.resolve(), stamp, device, pixel_filter, also, pipeline)]
+    return [_predictor(folder.resolve(), stamp, device, pixel_filter, also, pipeline, first_pass_mask)]
 
 
 @functools.lru_cache(maxsize=8)
 def _predictor(folder: Path, stamp: tuple[int, int] | None, device: str | None, pixel_filter: str | None,
-               also: tuple[str, ...], pipeline: str):
+               also: tuple[str, ...], pipeline: str, first_pass_mask: str):
     from pvbench.pvnet.predict import Predictor
 
-    return Predictor(folder, device=device, pixel_filter=pixel_filter, also_filters=also, pipeline=pipeline)
+    return Predictor(folder, device=device, pixel_filter=pixel_filter, also_filters=also, pipeline=pipeline,
+                     first_pass_mask=first_pass_mask)
 
 
 def _scene_available(scene: str) -> bool:
@@ -214,6 +215,7 @@ def evaluate_protocols(
     rerender: bool = False,
     pixel_filter: str | None = None,
     pipeline: str = "auto",
+    first_pass_mask: str = "all",
     also_filters: Sequence[str] = ("plain",),
     executor: str = "local",
     ray_address: str | None = None,
@@ -247,6 +249,9 @@ def evaluate_protocols(
             trained on object-centric crops), ``"two-stage"`` or ``"full"``
             (:class:`~pvbench.pvnet.predict.Predictor`); a pipeline other
             than the model's own is labelled ``:pipeline``.
+        first_pass_mask: which pixels of a two-stage model's whole-image
+            pass place its crop (:class:`~pvbench.pvnet.predict.Predictor`);
+            other than ``"all"``, rows are labelled ``:first-MODE``.
         executor, ray_address: ``"ray"`` scores each model and the oracle on
             each protocol and object as one Ray task (on the cluster at
             ``ray_address``, or a local instance with ``workers`` CPUs); the
@@ -288,7 +293,12 @@ def evaluate_protocols(
             continue
         jobs += _protocol_jobs(protocol, chosen, models, explicit, skipped, count=count, root=root, workers=workers,
                                backend=backend, rerender=rerender)
-    kw = dict(oracle=oracle, count=count, out=out, device=device, overlays=overlays, filters=filters, pipeline=pipeline)
+    from pvbench.pvnet.predict import FIRST_PASS_MASKS
+
+    if first_pass_mask not in FIRST_PASS_MASKS:
+        raise PvbenchError(f"--first-pass-mask must be one of {', '.join(FIRST_PASS_MASKS)}, got {first_pass_mask!r}")
+    kw = dict(oracle=oracle, count=count, out=out, device=device, overlays=overlays, filters=filters, pipeline=pipeline,
+              first_pass_mask=first_pass_mask)
     if executor == "ray":
         all_rows = _run_jobs_on_ray(jobs, ray_address, workers, **kw)
     else:
@@ -355,7 +365,7 @@ def _protocol_jobs(protocol: Protocol, objects: list[str], models: list[_Model],
 
 def _run_job(job: _Job, model: tuple[str, str, Path] | None, *, oracle: bool, count: int | None, out: Path,
              device: str | None, overlays: int, filters: tuple[str | None, tuple[str, ...]], pipeline: str,
-             progress: bool = True) -> list[dict]:
+             first_pass_mask: str = "all", progress: bool = True) -> list[dict]:
     """The rows of ``job``: every one of its models (``model`` None) or that one model, and the oracle if asked."""
     from pvbench.benchmark.evaluate import evaluate
     from pvbench.dataset.reader import BopDataset
@@ -363,7 +373,7 @@ def _run_job(job: _Job, model: tuple[str, str, Path] | None, *, oracle: bool, co
     data = BopDataset(job.data_root, job.data_split)
     chosen = job.models if model is None else (model,)
     predictors = [(variant, name, p) for variant, name, folder in chosen
-                  for p in _predictors(folder, device, *filters, pipeline=pipeline)]
+                  for p in _predictors(folder, device, *filters, pipeline=pipeline, first_pass_mask=first_pass_mask)]
     return evaluate(data, job.obj_id, job.protocol, predictors, oracle=oracle, count=count, results_dir=out,
                     overlays=overlays, reference=job.reference, progress=progress)
 

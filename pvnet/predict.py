@@ -19,6 +19,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -145,6 +146,16 @@ class Predictor:
             default 2 re-centres it on the first crop's pose, which lowered
             the keypoint error and doubled ADD on the recipe's probe, see
             docs/results.md).
+        first_pass_mask: which of the whole-image pass's object pixels vote
+            for the crop's placement in two-stage mode: ``"all"``;
+            ``"largest"``, the largest 8-connected region of the predicted
+            mask; or ``"voted"``, of its four largest regions the one whose
+            pixels' vectors agree most (the largest sum of voting inliers over
+            the keypoints); or ``"verified"``, a crop for each of those four
+            regions and the one whose own pass votes most consistently (the
+            largest sum of voting inliers; up to three more network passes). False positives elsewhere in a
+            cluttered scene then do not move the crop. The crop passes always
+            vote with their whole mask.
 
     Two stages (:mod:`pvbench.pvnet.crops`): the first pass runs on the whole
     image at the model's input scale and votes with the main filter; each
@@ -161,7 +172,7 @@ class Predictor:
                  method: str = "uncertainty", seed: int = 0, pixel_filter: str | None = None,
                  also_filters: tuple[str, ...] = (), pipeline: str = "auto", second_passes: int = 2,
                  runtime: str = "torch", threads: int | None = None, precision: str = "fp32",
-                 first_pass_scale: float | None = None):
+                 first_pass_scale: float | None = None, first_pass_mask: str = "all"):
         from .export import is_onnx_file
 
         if runtime not in RUNTIMES:
@@ -211,6 +222,9 @@ class Predictor:
         if not isinstance(second_passes, int) or second_passes < 1:
             raise PvbenchError(f"second_passes must be a positive integer, got {second_passes!r}")
         self.second_passes = second_passes
+        if first_pass_mask not in FIRST_PASS_MASKS:
+            raise PvbenchError(f"unknown first_pass_mask {first_pass_mask!r}; known: {', '.join(FIRST_PASS_MASKS)}")
+        self.first_pass_mask = first_pass_mask
         #: the whole-image pass's input (the model's own scale unless ``first_pass_scale`` is given)
         self.first_input = self.meta.input
         if first_pass_scale is not None:
@@ -252,6 +266,8 @@ class Predictor:
         label = label if self.pipeline == own else f"{label}:{self.pipeline}"
         if self.first_input.input_scale != self.meta.input.input_scale:
             label += f":first{self.first_input.input_scale:g}"
+        if self.pipeline == "two-stage" and self.first_pass_mask != "all":
+            label += f":first-{self.first_pass_mask}"
         if self.runtime == "onnx":
             label += ":onnx-int8" if self.model.metadata.get("int8") else ":onnx"
         elif self.precision == "bf16":
@@ -319,9 +335,13 @@ class Predictor:
                 return {k: v.float() for k, v in self.model(x).items()}
         return self.model(x)
 
-    def _vote_and_solve(self, view: _View, obj_id: int, camera: Camera, flt):
-        """``(mask, votes, keypoints, covariances, pose, (voting ms, pnp ms))``; keypoints and covariances in image pixels."""
-        mask = view.outputs["seg"][1] > view.outputs["seg"][0]
+    def _vote_and_solve(self, view: _View, obj_id: int, camera: Camera, flt, mask: torch.Tensor | None = None):
+        """``(mask, votes, keypoints, covariances, pose, (voting ms, pnp ms))``; keypoints and covariances in image pixels.
+
+        ``mask``: the pixels that vote (default: the view's predicted mask).
+        """
+        if mask is None:
+            mask = view.outputs["seg"][1] > view.outputs["seg"][0]
         gen = torch.Generator(device="cpu").manual_seed(self.seed)
         ta = time.perf_counter()
         votes = vote_keypoints(mask, view.outputs["vertex"], view.outputs.get("conf") if flt.needs_conf else None,
@@ -339,14 +359,29 @@ class Predictor:
         """The crop around object ``c`` placed by the first pass, and the network's outputs on it."""
         ta = time.perf_counter()
         ref = self.meta.objects[c]
-        mask, votes, kps, _, pose, _ = self._vote_and_solve(first, ref.id, camera, self.filter)
-        place = _crop_placement(mask.cpu().numpy(), votes.valid.cpu().numpy(), kps, pose, camera,
-                                self.diameters[ref.id], first.scale, first.to_original)
+        candidates = [None]
+        if self.first_pass_mask != "all" and first.crop_to_image is None:
+            seg = first.outputs["seg"]
+            candidates = mask_regions(seg[1] > seg[0], 1 if self.first_pass_mask == "largest" else 4)
+        solved = [self._vote_and_solve(first, ref.id, camera, self.filter, region) for region in candidates]
+        if self.first_pass_mask == "voted":
+            solved = [max(solved, key=lambda r: float(r[1].inlier_counts.sum()))]
+        places = [_crop_placement(mask.cpu().numpy(), votes.valid.cpu().numpy(), kps, pose, camera,
+                                  self.diameters[ref.id], first.scale, first.to_original)
+                  for mask, votes, kps, _, pose, _ in solved]
+        places = [pl for pl in places if pl is not None]
         tb = time.perf_counter()
         shared["first_pass_voting"] = shared.get("first_pass_voting", 0.0) + 1000 * (tb - ta)
-        if place is None:
+        if not places:
             return dataclasses.replace(first, failed="the first pass found no object pixel")
-        return self._crop_view(rgb, c, place, shared)
+        views = [self._crop_view(rgb, c, pl, shared) for pl in places]
+        if len(views) == 1:
+            return views[0]
+        # "verified": the crop whose own pass votes most consistently (its pixels at the training scale)
+        tc = time.perf_counter()
+        scores = [float(self._vote_and_solve(v, ref.id, camera, self.filter)[1].inlier_counts.sum()) for v in views]
+        shared["first_pass_voting"] += 1000 * (time.perf_counter() - tc)
+        return views[int(np.argmax(scores))]
 
     def _prior_placement(self, T: np.ndarray, camera: Camera, obj_id: int) -> tuple[np.ndarray, float] | None:
         """``(centre, projected diameter)`` of a prior pose, or None when it is no use (behind, outside)."""
@@ -456,6 +491,20 @@ def _crop_placement(mask: np.ndarray, valid: np.ndarray, keypoints: np.ndarray, 
 
 
 PIPELINES = ("auto", "two-stage", "full")
+#: which object pixels of a two-stage model's whole-image pass place its crop
+FIRST_PASS_MASKS = ("all", "largest", "voted", "verified")
+
+
+def mask_regions(mask: torch.Tensor, limit: int) -> list[torch.Tensor]:
+    """The ``limit`` largest 8-connected regions of a boolean ``(H, W)`` mask, largest first.
+
+    ``[mask]`` itself when it has at most one region (an empty mask included).
+    """
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.cpu().numpy().astype(np.uint8), connectivity=8)
+    if n <= 2:  # the background and at most one region
+        return [mask]
+    order = 1 + np.argsort(-stats[1:, cv2.CC_STAT_AREA], kind="stable")[:limit]
+    return [torch.from_numpy(labels == i).to(mask.device) for i in order]
 
 
 def method_label(variant: str, strategy: str, pixel_filter: str) -> str:

@@ -59,6 +59,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pipeline", default="auto", choices=("auto", "two-stage", "full"),
                         help="auto: two stages for models trained on object-centric crops, else the whole image; "
                              "full: one whole-image pass (labelled ':full')")
+    parser.add_argument("--first-pass-mask", default="all", choices=("all", "largest", "voted", "verified"),
+                        help="two-stage models: which object pixels of the whole-image pass place the crop: all "
+                             "(default), the mask's largest region, its most consistently voting region, or the "
+                             "crop that votes most consistently of its 4 largest regions' (rows labelled "
+                             "':first-MODE')")
     parser.add_argument("--filter", dest="pixel_filter", metavar="FILTER",
                         help="vote every model with this pixel filter (plain, pvnet-vc, cos-pvnet) instead of "
                              "its variant's own; rows labelled variant/FILTER")
@@ -78,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
         bop_reference=parse_reference(args.bop_reference), out=args.out, device=args.device,
         oracle=not args.no_oracle, overlays=args.overlays, workers=args.workers, backend=args.backend,
         rerender=args.rerender, pixel_filter=args.pixel_filter, pipeline=args.pipeline,
+        first_pass_mask=args.first_pass_mask,
         also_filters=() if args.also_filters.strip().lower() == "none" else _names(args.also_filters) or (),
         executor=args.executor, ray_address=args.ray_address,
     )

@@ -32,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="vote with this pixel filter (plain, pvnet-vc, cos-pvnet) instead of the variant's own")
     parser.add_argument("--pipeline", default="auto", choices=("auto", "two-stage", "full"),
                         help="auto: two stages for a model trained on object-centric crops, else the whole image")
+    parser.add_argument("--first-pass-mask", default="all", choices=("all", "largest", "voted", "verified"),
+                        help="two-stage models: which object pixels of the whole-image pass place the crop "
+                             "(pvbench evaluate --help)")
 
 
 def _dataset_context(image: Path):
@@ -67,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
 
     predictor = Predictor(args.checkpoint, device=args.device, method=args.pnp, seed=args.seed,
                           pixel_filter=args.pixel_filter, pipeline=args.pipeline, runtime=args.runtime,
-                          threads=args.threads)
+                          threads=args.threads, first_pass_mask=args.first_pass_mask)
     results = []
     for image in args.images:
         rgb = read_rgb(image)

@@ -3,13 +3,22 @@
 ``crops``: the model with 1 to 4 crop passes placed as the predictor places
 them, and with the first crop placed by the true pose (``prior``), at the true
 scale and at 0.93 / 1.07 of it (the true pose moved along its line of sight).
-``voting``: the same network with seven voting configurations. Prints, per
+``voting``: the same network with seven voting configurations. ``scale``:
+the second-stage crops at other sizes and object fractions than the model's
+training crop (the network is fully convolutional; training jitters the
+object's scale x0.7-1.4, so fractions 0.42-0.84 of the crop are in its
+training range), to test whether a larger object in the crop sets the depth
+more precisely. ``first``: the whole-image pass's crop placed by all its
+object pixels, by the mask's largest region, by its most consistently
+voting region, or by the crop that votes most consistently of those four
+regions' crops (``first_pass_mask``), with 2 crops. Prints, per
 protocol and configuration, ADD(-S), 2D projection, the median keypoint error
 and the median signed and absolute depth errors.
 
-usage: .venv/bin/python scripts/experiments/depth_bias.py crops|voting MODEL_DIR PROTOCOLS_DIR OBJECT PROTOCOLS
+usage: .venv/bin/python scripts/experiments/depth_bias.py crops|voting|scale|first MODEL_DIR PROTOCOLS_DIR OBJECT PROTOCOLS [ONLY]
    e.g. .venv/bin/python scripts/experiments/depth_bias.py crops workspace/cpu-benchmark/models/pvnet-duck-cpu \\
             workspace/cpu-benchmark/protocols duck lmo,lm
+ONLY: run only the configurations whose names contain one of these comma-separated words.
 """
 import dataclasses
 import sys
@@ -19,6 +28,7 @@ import torch
 
 from pvbench.benchmark.evaluate import model_points, score
 from pvbench.dataset.reader import BopDataset
+from pvbench.pvnet.crops import CropSpec
 from pvbench.pvnet.predict import Predictor
 from pvbench.pvnet.voting import VotingConfig
 
@@ -37,13 +47,24 @@ elif what == "voting":
         ("default", {}), ("refine 0", {"refine_iterations": 0}), ("power 0", {"refine_distance_power": 0.0}),
         ("power 3", {"refine_distance_power": 3.0}), ("power 4", {"refine_distance_power": 4.0}),
         ("inlier .995", {"inlier_threshold": 0.995}), ("inlier .98", {"inlier_threshold": 0.98}))}
+elif what == "scale":
+    confs = {f"crop {size}, object {fraction}": ({}, None, CropSpec(size, fraction))
+             for size, fraction in ((96, 0.6), (96, 0.7), (96, 0.8), (128, 0.6), (128, 0.7), (160, 0.6))}
+elif what == "first":
+    confs = {f"first pass {mask}": ({"first_pass_mask": mask}, None) for mask in ("all", "largest", "voted", "verified")}
 else:
-    sys.exit(f"unknown probe {what!r}: crops or voting")
+    sys.exit(f"unknown probe {what!r}: crops, voting, scale or first")
+# every entry: (Predictor keyword arguments, prior scale, crop spec or None for the model's own)
+confs = {name: conf if len(conf) == 3 else (*conf, None) for name, conf in confs.items()}
+if len(sys.argv) > 6:
+    confs = {name: conf for name, conf in confs.items() if any(w in name for w in sys.argv[6].split(","))}
 for proto in protocols.split(","):
     ds = BopDataset(f"{root}/{proto}/{obj}", "test")
     samples = [(lab, ds.load(lab, depth=False)) for lab in ds.labels]
-    for name, (kwargs, gt_scale) in confs.items():
+    for name, (kwargs, gt_scale, crop) in confs.items():
         p = Predictor(model, device="cpu", **kwargs)
+        if crop is not None:
+            p.crop = crop
         out = []
         for lab, s in samples:
             for gt_id, t in enumerate(lab.targets):

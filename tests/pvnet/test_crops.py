@@ -23,7 +23,7 @@ from pvbench.pvnet.crops import (
     warp_labels,
 )
 from pvbench.pvnet.data import AugmentConfig, InputSpec, PoseDataset
-from pvbench.pvnet.predict import Predictor, _crop_placement
+from pvbench.pvnet.predict import FIRST_PASS_MASKS, Predictor, _crop_placement, mask_regions
 from pvbench.pvnet.profiles import get_profile
 from pvbench.pvnet.pretrain import (
     PretextData,
@@ -217,6 +217,77 @@ def test_first_pass_scale_sets_the_whole_image_input_only(crop_model, duck_root)
         Predictor(crop_model, device="cpu", first_pass_scale=5.0)
     with pytest.raises(PvbenchError, match="whole-image pass of a two-stage model"):
         Predictor(crop_model, device="cpu", pipeline="full", first_pass_scale=0.3)
+
+
+def test_mask_regions_are_the_largest_first() -> None:
+    mask = torch.zeros(40, 60, dtype=torch.bool)
+    mask[2:6, 2:6] = True  # 16 pixels
+    mask[10:20, 30:40] = True  # 100
+    mask[30:35, 5:10] = True  # 25
+    mask[35, 10] = True  # touches the 25-pixel region diagonally: 8-connected, so it joins it
+    regions = mask_regions(mask, 2)
+    assert [int(r.sum()) for r in regions] == [100, 26]
+    assert all(not (r & ~mask).any() for r in regions)
+    assert [int(r.sum()) for r in mask_regions(mask, 9)] == [100, 26, 16]
+    one = torch.zeros(8, 8, dtype=torch.bool)
+    assert mask_regions(one, 4)[0] is one  # an empty mask: itself
+    one[1:3, 1:3] = True
+    assert mask_regions(one, 4)[0] is one
+
+
+def _fake_network(p: Predictor, bright_centre: tuple[float, float], blob_centre: tuple[float, float], k: int):
+    """A network for ``p``. The whole-image pass sees a large region at ``blob_centre`` and a small one at
+    ``bright_centre``, each voting for its own centre; a crop pass sees a disc at its centre, whose pixels vote
+    for that centre when it is bright and in random directions otherwise."""
+    gen = torch.Generator().manual_seed(0)
+
+    def towards(xs: torch.Tensor, ys: torch.Tensor, cx: float, cy: float) -> torch.Tensor:
+        d = torch.stack([cx - xs, cy - ys])
+        return (d / d.norm(dim=0).clamp_min(1e-6)).repeat(k, 1, 1)[None]
+
+    def run(x: torch.Tensor) -> dict[str, torch.Tensor]:
+        h, w = x.shape[2:]
+        ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
+        if (h, w) != (p.crop.size, p.crop.size):  # the whole image, at the first pass's scale
+            s = p.first_input.input_scale
+            big = (xs - blob_centre[0] * s) ** 2 + (ys - blob_centre[1] * s) ** 2 < (60 * s) ** 2
+            small = (xs - bright_centre[0] * s).abs().le(20 * s) & (ys - bright_centre[1] * s).abs().le(20 * s)
+            fg = big | small
+            vertex = torch.where(big[None, None], towards(xs, ys, blob_centre[0] * s, blob_centre[1] * s),
+                                 towards(xs, ys, bright_centre[0] * s, bright_centre[1] * s))
+        else:
+            c = (p.crop.size - 1) / 2
+            fg = (xs - c) ** 2 + (ys - c) ** 2 < 15 ** 2
+            bright = float(x[0, :, int(c), int(c)].mean()) > 1.0
+            vertex = towards(xs, ys, c, c) if bright else torch.randn(1, 2 * k, h, w, generator=gen)
+        seg = torch.stack([(~fg).float(), fg.float()])[None] * 10
+        return {"seg": seg, "vertex": vertex}
+    return run
+
+
+def test_verified_first_pass_places_the_crop_on_the_region_that_votes(crop_model, duck_root) -> None:
+    cam = BopDataset(duck_root, "train").labels[0].camera
+    rgb = np.full((cam.height, cam.width, 3), 100, np.uint8)
+    bright, blob = (500.0, 240.0), (150.0, 240.0)
+    rgb[220:261, 480:521] = 255
+    first_crops = {}
+    for mode in FIRST_PASS_MASKS:
+        p = Predictor(crop_model, device="cpu", first_pass_mask=mode)
+        p._network = _fake_network(p, bright, blob, p.meta.num_keypoints)
+        places = []
+        real = p._crop_view
+        p._crop_view = lambda rgb, c, place, shared, real=real, places=places: (places.append(place[0]), real(rgb, c, place, shared))[1]
+        pred = p.predict(rgb, cam)[0]
+        first_crops[mode] = places
+        assert p.label == ("pvnet" if mode == "all" else f"pvnet:first-{mode}")
+        if mode == "verified":  # a crop per region, then the re-centred one
+            assert len(places) == 3
+            assert np.linalg.norm(pred.keypoints[0] - bright) < 3.0
+    # the largest region, which also has the most votes in the whole image, is not the object
+    assert np.linalg.norm(first_crops["largest"][0] - blob) < 3 and np.linalg.norm(first_crops["voted"][0] - blob) < 3
+    assert len(first_crops["all"]) == len(first_crops["largest"]) == len(first_crops["voted"]) == 2
+    with pytest.raises(PvbenchError, match="unknown first_pass_mask"):
+        Predictor(crop_model, device="cpu", first_pass_mask="biggest")
 
 
 def test_two_stage_needs_a_crop_model(tmp_path, duck_root) -> None:
