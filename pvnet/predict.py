@@ -149,13 +149,13 @@ class Predictor:
         first_pass_mask: which of the whole-image pass's object pixels vote
             for the crop's placement in two-stage mode: ``"all"``;
             ``"largest"``, the largest 8-connected region of the predicted
-            mask; or ``"voted"``, of its four largest regions the one whose
+            mask; ``"voted"``, of its four largest regions the one whose
             pixels' vectors agree most (the largest sum of voting inliers over
             the keypoints); or ``"verified"``, a crop for each of those four
             regions and the one whose own pass votes most consistently (the
-            largest sum of voting inliers; up to three more network passes). False positives elsewhere in a
-            cluttered scene then do not move the crop. The crop passes always
-            vote with their whole mask.
+            same sum; up to three more network passes). False positives
+            elsewhere in a cluttered scene then do not move the crop. The
+            crop passes always vote with their whole mask.
 
     Two stages (:mod:`pvbench.pvnet.crops`): the first pass runs on the whole
     image at the model's input scale and votes with the main filter; each
