@@ -111,7 +111,8 @@ class TrainOptions:
         split: dataset split; None: ``train`` (or BOP's ``train_pbr``) if present, else the only split.
         profile: profile name.
         overrides: profile fields to override (``epochs``, ``steps``,
-            ``batch_size``, ``lr``, ``width``, ``input_scale``, ``crop``, ...).
+            ``batch_size``, ``lr``, ``width``, ``input_scale``, ``crop``, ...),
+            and ``crop_scale_range``, the augmentation's object-crop scale jitter.
         out: model folder; None: :func:`~pvbench.pvnet.checkpoint.default_model_dir`.
         resume: continue the checkpoint in ``out`` (the settings must match).
         overwrite: replace an existing model folder's checkpoint and log.
@@ -326,6 +327,12 @@ def _resolve_profile(opts: TrainOptions) -> Profile:
     profile = get_profile(opts.profile).for_variant(opts.variant)
     profile = dataclasses.replace(profile, **STRATEGY_SETTINGS[opts.strategy])
     overrides = dict(opts.overrides)
+    jitter = overrides.pop("crop_scale_range", None)
+    if jitter is not None:  # one field of the profile's augmentation
+        if not profile.object_crop and not overrides.get("object_crop"):
+            raise PvbenchError("crop_scale_range (--crop-jitter) jitters object-centric crops: the profile "
+                               f"'{profile.name}' has none (give --object-crop SIDE)")
+        overrides["augment"] = dataclasses.replace(profile.augment, crop_scale_range=tuple(float(v) for v in jitter))
     if not opts.augment:
         overrides["augment"] = AugmentConfig(enabled=False)
     if opts.num_workers is not None:

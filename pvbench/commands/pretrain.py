@@ -61,6 +61,22 @@ def _render_default(count: int, workers: int) -> Path:
     return out
 
 
+def source_label(data_dir: Path) -> str:
+    """How the encoder's record names its data: portable, not this machine's absolute path.
+
+    A folder in the workspace is ``$PVBENCH_WORKSPACE/...``, one below the
+    current folder is relative to it, any other is given as it was.
+    """
+    from pvbench.workspace import root
+
+    path = Path(data_dir).expanduser().resolve()
+    for base, prefix in ((root(), "$PVBENCH_WORKSPACE"), (Path.cwd().resolve(), "")):
+        if path.is_relative_to(base):
+            rel = path.relative_to(base).as_posix()
+            return f"{prefix}/{rel}" if prefix else rel
+    return str(data_dir)
+
+
 def run(args: argparse.Namespace) -> int:
     from pvbench.pvnet.crops import CropSpec
     from pvbench.pvnet.pretrain import PretextData, PretrainConfig, pretrain
@@ -79,6 +95,6 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or root() / "encoders" / f"geometry-w{args.width:g}.pt"
     data = PretextData(data_dir, args.split, config)
     print(f"pretrain: {len(data.items)} object crops from {len(data.images)} images of {data_dir}", flush=True)
-    summary = pretrain(data, Path(out), config, threads=args.threads, sources=[str(data_dir)], resume=args.resume)
+    summary = pretrain(data, Path(out), config, threads=args.threads, sources=[source_label(data_dir)], resume=args.resume)
     print(f"pretrain: encoder -> {out} ({summary['train_seconds']:.0f} s; final {summary['final_losses']})")
     return 0

@@ -36,6 +36,18 @@ def _crop(text: str) -> tuple[int, int]:
     return values[0], values[1]
 
 
+def _range(text: str) -> tuple[float, float]:
+    """``"0.85:1.2"`` -> ``(0.85, 1.2)``: a positive low:high range."""
+    parts = text.split(":")
+    try:
+        lo, hi = (float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LOW:HIGH, e.g. 0.7:1.4, got {text!r}") from None
+    if not 0 < lo <= hi:
+        raise argparse.ArgumentTypeError(f"expected 0 < LOW <= HIGH, got {text!r}")
+    return lo, hi
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     ws = "$PVBENCH_WORKSPACE (default ./workspace)"
     parser.add_argument("--variant", default="pvnet", help="network variant: pvnet, pvnet-vc, cos-pvnet (default pvnet)")
@@ -65,6 +77,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--object-crop", type=int, metavar="SIDE",
                    help="train on object-centric SIDExSIDE crops and predict in two stages (0: off)")
     g.add_argument("--object-fraction", type=float, help="object diameter / crop side of --object-crop (0.6)")
+    g.add_argument("--crop-jitter", type=_range, metavar="LOW:HIGH",
+                   help="object-centric crops: the training scale jitter, a factor uniform in LOW:HIGH (0.7:1.4)")
     g.add_argument("--vector-beta", type=float, help="smooth-L1 transition of the vector loss (1: PVNet's)")
     g.add_argument("--proxy-weight", type=float, metavar="W",
                    help="add the proxy voting loss (keypoint-to-ray distance, px) with this weight (0: off)")
@@ -176,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
         "width": args.width, "input_scale": args.input_scale, "crop": args.crop,
         "lr_schedule": args.lr_schedule, "amp": args.amp,
         "object_crop": args.object_crop, "object_fraction": args.object_fraction, "ema_decay": args.ema, "vector_beta": args.vector_beta,
-        "proxy_weight": args.proxy_weight,
+        "proxy_weight": args.proxy_weight, "crop_scale_range": args.crop_jitter,
         "encoder": None if args.encoder is None else ("" if args.encoder == "none" else args.encoder),
     }
     if args.object_crop and args.crop is None:

@@ -148,6 +148,28 @@ def test_profile_checks_object_crop_settings() -> None:
     assert ok.object_crop == 64
 
 
+def test_crop_jitter_option_sets_the_object_crops_scale_jitter(duck_root, tmp_path, capsys) -> None:
+    from pvbench.cli import main
+    from pvbench.pvnet.checkpoint import load_checkpoint
+
+    out = tmp_path / "m"
+    argv = ["train", "--profile", "tiny", "--data", str(duck_root), "--steps", "1", "--object-crop", "64",
+            "--crop-jitter", "0.85:1.2", "--out", str(out), "--no-progress"]
+    assert main(argv) == 0
+    augment = load_checkpoint(out / "checkpoint.pt").meta.train_config["profile"]["augment"]
+    assert augment["crop_scale_range"] == [0.85, 1.2] and augment["rotation_deg"] == 30.0  # the rest kept
+    capsys.readouterr()
+    assert main([*argv[:-5], "--crop-jitter", "0.85:1.3", "--out", str(out), "--resume", "--no-progress"]) == 2
+    assert "augment.crop_scale_range" in capsys.readouterr().err  # a resume with another jitter is refused
+    for bad in ("1.2:0.8", "0:1", "fast"):
+        with pytest.raises(SystemExit):
+            main([*argv[:-4], bad, "--out", str(tmp_path / "x")])
+        assert "LOW" in capsys.readouterr().err
+    assert main(["train", "--profile", "tiny", "--data", str(duck_root), "--steps", "1", "--crop-jitter", "0.8:1.2",
+                 "--out", str(tmp_path / "y"), "--no-progress"]) == 2
+    assert "has none (give --object-crop SIDE)" in capsys.readouterr().err
+
+
 # --- the first pass places the crop ------------------------------------------------------------
 
 
@@ -290,6 +312,18 @@ def test_verified_first_pass_places_the_crop_on_the_region_that_votes(crop_model
         Predictor(crop_model, device="cpu", first_pass_mask="biggest")
 
 
+@pytest.mark.parametrize("command", ["evaluate", "predict"])
+def test_cli_first_pass_mask_choices_are_the_predictors(command: str) -> None:
+    """The CLI writes its choices out (it does not import torch); they must stay the Predictor's."""
+    from pvbench.cli import build_parser
+
+    parser = build_parser([command])
+    sub = next(a for a in parser._actions if a.dest == "command").choices[command]
+    option = next(a for a in sub._actions if "--first-pass-mask" in a.option_strings)
+    assert tuple(option.choices) == FIRST_PASS_MASKS
+    assert option.default == FIRST_PASS_MASKS[0] == "all"
+
+
 def test_two_stage_needs_a_crop_model(tmp_path, duck_root) -> None:
     out = tmp_path / "m"
     train(TrainOptions(variant="pvnet", objects=("duck",), profile="tiny", data=duck_root, out=out,
@@ -400,6 +434,20 @@ def test_pretrain_command(duck_root, tmp_path, capsys) -> None:
     assert json.loads(state["meta"])["config"]["amp"] is False
     assert main(["pretrain", "--data", str(duck_root), "--steps", "0", "--out", str(out)]) != 0
     assert "--steps and --batch-size must be positive" in capsys.readouterr().err
+
+
+def test_pretrain_records_its_data_without_this_machines_paths(tmp_path, monkeypatch) -> None:
+    from pvbench.commands.pretrain import source_label
+
+    ws, here, elsewhere = tmp_path / "ws", tmp_path / "project", tmp_path / "other" / "set"
+    for d in (ws / "datasets" / "pretrain-522", here / "data" / "mine", elsewhere):
+        d.mkdir(parents=True)
+    monkeypatch.setenv("PVBENCH_WORKSPACE", str(ws))
+    monkeypatch.chdir(here)
+    assert source_label(ws / "datasets" / "pretrain-522") == "$PVBENCH_WORKSPACE/datasets/pretrain-522"
+    assert source_label(Path("data/mine")) == "data/mine"
+    assert source_label(here / "data" / "mine") == "data/mine"
+    assert source_label(elsewhere) == str(elsewhere)  # outside both: as given
 
 
 def test_the_packaged_encoder_fits_every_variant_of_the_cpu_profile() -> None:
