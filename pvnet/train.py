@@ -329,7 +329,7 @@ def _resolve_profile(opts: TrainOptions) -> Profile:
     overrides = dict(opts.overrides)
     jitter = overrides.pop("crop_scale_range", None)
     if jitter is not None:  # one field of the profile's augmentation
-        if not profile.object_crop and not overrides.get("object_crop"):
+        if not overrides.get("object_crop", profile.object_crop):
             raise PvbenchError("crop_scale_range (--crop-jitter) jitters object-centric crops: the profile "
                                f"'{profile.name}' has none (give --object-crop SIDE)")
         overrides["augment"] = dataclasses.replace(profile.augment, crop_scale_range=tuple(float(v) for v in jitter))

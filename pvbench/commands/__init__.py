@@ -8,6 +8,8 @@ Each command lives in its own module with two functions:
 
 from __future__ import annotations
 
+from pvbench.errors import PvbenchError
+
 COMMANDS: dict[str, tuple[str, str]] = {
     "render": ("pvbench.commands.render", "render an occluded, pose-labelled dataset (BOP format)"),
     "train": ("pvbench.commands.train", "train a PVNet variant on a dataset"),
@@ -21,3 +23,15 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("pvbench.commands.bench", "speed and memory benchmarks"),
     "task": ("pvbench.commands.task", "closed-loop robot tasks on the pose estimates (dock)"),
 }
+
+
+def parse_range(text: str, name: str, cast=float) -> tuple:
+    """``"a"`` or ``"MIN:MAX"`` -> ``(a, a)`` / ``(MIN, MAX)``, each cast; ``name`` is the flag's, for errors."""
+    parts = str(text).split(":")
+    try:
+        vals = [cast(v) for v in parts]
+    except ValueError:
+        raise PvbenchError(f"--{name} '{text}': expected a value or MIN:MAX") from None
+    if len(vals) not in (1, 2) or vals[0] > vals[-1]:
+        raise PvbenchError(f"--{name} '{text}': expected a value or MIN:MAX with MIN <= MAX")
+    return vals[0], vals[-1]

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from pvbench.commands import parse_range
 from pvbench.errors import PvbenchError
 
 
@@ -130,7 +131,7 @@ def parse_materials(text: str) -> dict[str, tuple[float, float] | None]:
         if not sep or key not in out:
             raise PvbenchError(f"--materials '{text}': expected fixed, random, or metallic=MIN:MAX and/or "
                                f"roughness=MIN:MAX (comma-separated), got '{item}'")
-        lo, hi = _range(value, f"materials {key}")
+        lo, hi = parse_range(value, f"materials {key}")
         if not 0.0 <= lo <= hi <= 1.0:
             raise PvbenchError(f"--materials {key}={value}: expected a range within [0, 1]")
         out[key] = (lo, hi)
@@ -148,18 +149,6 @@ def parse_light_kinds(text: str) -> tuple[str, ...]:
     if bad or not names:
         raise PvbenchError(f"--light-kinds '{text}': expected all or some of {', '.join(LIGHT_KINDS)}")
     return tuple(k for k in LIGHT_KINDS if k in names)
-
-
-def _range(text: str, name: str, cast=float) -> tuple:
-
-    parts = str(text).split(":")
-    try:
-        vals = [cast(v) for v in parts]
-    except ValueError:
-        raise PvbenchError(f"--{name} '{text}': expected a value or MIN:MAX") from None
-    if len(vals) not in (1, 2) or vals[0] > vals[-1]:
-        raise PvbenchError(f"--{name} '{text}': expected a value or MIN:MAX with MIN <= MAX")
-    return vals[0], vals[-1]
 
 
 #: ``--randomise``: every randomisation on, as the flags' values (``pvbench bench render --randomise``
@@ -207,7 +196,7 @@ def build_config(args: argparse.Namespace):
     problems = camera.validate()
     if problems:
         raise PvbenchError(f"--camera/--size: {'; '.join(problems)}")
-    distance = _range(args.distance, "distance")
+    distance = parse_range(args.distance, "distance")
     if distance[0] <= 0.05:
         raise PvbenchError(f"--distance '{args.distance}': targets must be more than 0.05 m away")
     inplane = {}
@@ -219,7 +208,7 @@ def build_config(args: argparse.Namespace):
         raise PvbenchError(f"--truncation {args.truncation:g}: expected a share of the silhouette in [0, 1)")
     if args.distractor_count is None:
         args.distractor_count = "3:6" if args.layout == "tabletop" and args.scene == "object" else "0"
-    n_dis = _range(args.distractor_count, "distractor-count", int)
+    n_dis = parse_range(args.distractor_count, "distractor-count", int)
     if n_dis[0] < 0:
         raise PvbenchError(f"--distractor-count '{args.distractor_count}': expected counts >= 0")
     if args.distractors is not None and n_dis[1] == 0:
@@ -227,7 +216,7 @@ def build_config(args: argparse.Namespace):
                            "--distractor-count N or MIN:MAX")
     if n_dis[1] > 0 and args.scene != "object":
         raise PvbenchError("--distractor-count applies to the object scene; the robot scene has its environment's props")
-    n_lights = _range(args.lights, "lights", int)
+    n_lights = parse_range(args.lights, "lights", int)
     if n_lights[0] < 0 or n_lights[1] > MAX_LIGHTS:
         raise PvbenchError(f"--lights '{args.lights}': expected counts in 0..{MAX_LIGHTS}")
     light_kinds = parse_light_kinds(args.light_kinds)
@@ -255,7 +244,7 @@ def build_config(args: argparse.Namespace):
         if changed:
             raise PvbenchError(f"{', '.join(changed)}: the object scene's lighting and materials; the robot scene "
                                "lights its environment itself")
-    n_occ = _range(args.occluders_per_target, "occluders-per-target", int)
+    n_occ = parse_range(args.occluders_per_target, "occluders-per-target", int)
     if n_occ[0] < 1:
         raise PvbenchError("--occluders-per-target: at least 1")
     return RenderConfig(

@@ -19,6 +19,7 @@ import signal
 import sys
 from pathlib import Path
 
+from pvbench.commands import parse_range
 from pvbench.errors import PvbenchError
 
 
@@ -36,15 +37,13 @@ def _crop(text: str) -> tuple[int, int]:
     return values[0], values[1]
 
 
-def _range(text: str) -> tuple[float, float]:
-    """``"0.85:1.2"`` -> ``(0.85, 1.2)``: a positive low:high range."""
-    parts = text.split(":")
-    try:
-        lo, hi = (float(p) for p in parts)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected LOW:HIGH, e.g. 0.7:1.4, got {text!r}") from None
-    if not 0 < lo <= hi:
-        raise argparse.ArgumentTypeError(f"expected 0 < LOW <= HIGH, got {text!r}")
+def _crop_jitter(text: str | None) -> tuple[float, float] | None:
+    """``--crop-jitter``: a positive ``LOW:HIGH`` scale range (or one fixed scale)."""
+    if text is None:
+        return None
+    lo, hi = parse_range(text, "crop-jitter")
+    if not lo > 0:
+        raise PvbenchError(f"--crop-jitter '{text}': the scale factors must be positive")
     return lo, hi
 
 
@@ -77,7 +76,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--object-crop", type=int, metavar="SIDE",
                    help="train on object-centric SIDExSIDE crops and predict in two stages (0: off)")
     g.add_argument("--object-fraction", type=float, help="object diameter / crop side of --object-crop (0.6)")
-    g.add_argument("--crop-jitter", type=_range, metavar="LOW:HIGH",
+    g.add_argument("--crop-jitter", metavar="LOW:HIGH",
                    help="object-centric crops: the training scale jitter, a factor uniform in LOW:HIGH (0.7:1.4)")
     g.add_argument("--vector-beta", type=float, help="smooth-L1 transition of the vector loss (1: PVNet's)")
     g.add_argument("--proxy-weight", type=float, metavar="W",
@@ -190,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
         "width": args.width, "input_scale": args.input_scale, "crop": args.crop,
         "lr_schedule": args.lr_schedule, "amp": args.amp,
         "object_crop": args.object_crop, "object_fraction": args.object_fraction, "ema_decay": args.ema, "vector_beta": args.vector_beta,
-        "proxy_weight": args.proxy_weight, "crop_scale_range": args.crop_jitter,
+        "proxy_weight": args.proxy_weight, "crop_scale_range": _crop_jitter(args.crop_jitter),
         "encoder": None if args.encoder is None else ("" if args.encoder == "none" else args.encoder),
     }
     if args.object_crop and args.crop is None:

@@ -161,10 +161,14 @@ def test_crop_jitter_option_sets_the_object_crops_scale_jitter(duck_root, tmp_pa
     capsys.readouterr()
     assert main([*argv[:-5], "--crop-jitter", "0.85:1.3", "--out", str(out), "--resume", "--no-progress"]) == 2
     assert "augment.crop_scale_range" in capsys.readouterr().err  # a resume with another jitter is refused
-    for bad in ("1.2:0.8", "0:1", "fast"):
-        with pytest.raises(SystemExit):
-            main([*argv[:-4], bad, "--out", str(tmp_path / "x")])
-        assert "LOW" in capsys.readouterr().err
+    for bad, why in (("1.2:0.8", "MIN <= MAX"), ("0:1", "must be positive"), ("fast", "MIN:MAX")):
+        assert main([*argv[:-4], bad, "--out", str(tmp_path / "x")]) == 2
+        err = capsys.readouterr().err
+        assert f"--crop-jitter '{bad}'" in err and why in err
+    assert not (tmp_path / "x").exists()
+    assert main(["train", "--profile", "cpu", "--data", str(duck_root), "--steps", "1", "--object-crop", "0",
+                 "--crop-jitter", "0.8:1.2", "--out", str(tmp_path / "z"), "--no-progress"]) == 2
+    assert "has none (give --object-crop SIDE)" in capsys.readouterr().err  # the cpu profile's crops turned off
     assert main(["train", "--profile", "tiny", "--data", str(duck_root), "--steps", "1", "--crop-jitter", "0.8:1.2",
                  "--out", str(tmp_path / "y"), "--no-progress"]) == 2
     assert "has none (give --object-crop SIDE)" in capsys.readouterr().err
