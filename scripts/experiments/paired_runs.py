@@ -13,7 +13,9 @@ passes) and Wilcoxon's signed-rank test on the keypoint errors.
 import argparse
 
 import pandas as pd
-from scipy.stats import binomtest, wilcoxon
+from scipy.stats import wilcoxon
+
+from pvbench.benchmark.tables import mcnemar
 
 KEY = ["scene_id", "im_id", "gt_id"]
 
@@ -49,8 +51,7 @@ def main() -> None:
             name = f"{other.model.iloc[0]} - {base.model.iloc[0]} {p}"
             for metric in ("proj_pass", "add_pass"):
                 x, y = base[metric].astype(bool).values, other[metric].astype(bool).values
-                gained, lost = int((~x & y).sum()), int((x & ~y).sum())
-                pv = binomtest(gained, gained + lost).pvalue if gained + lost else 1.0
+                gained, lost, pv = mcnemar(y, x)
                 print(f"{name} {metric}: {100 * (y.mean() - x.mean()):+.1f} points "
                       f"({gained} gained / {lost} lost), McNemar p = {pv:.3f}")
             diff = (other.kp_err_px - base.kp_err_px).dropna()
