@@ -102,9 +102,19 @@ def _oracle_estimate(sample, gt_id: int, kp3d: np.ndarray, T_gt: np.ndarray, K: 
     return _Estimate(pose.R, pose.t, pose.ok, pose.reason, kps, sample.masks_visib[gt_id], timing)
 
 
-def _network_estimate(p, width: int, height: int) -> _Estimate:
+def _network_estimate(p, width: int, height: int, refined: bool = True) -> _Estimate:
+    """A network's estimate; ``refined`` False: its pose before the refinement (PnP's translation, no refinement time)."""
     mask = cv2.resize(p.mask.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST) > 0
-    return _Estimate(p.R, p.t, p.ok, p.reason, p.keypoints, mask, p.timings_ms)
+    if refined or p.refinement is None:
+        return _Estimate(p.R, p.t, p.ok, p.reason, p.keypoints, mask, p.timings_ms)
+    return _Estimate(p.R, p.t_pnp, p.ok, p.reason, p.keypoints, mask, {**p.timings_ms, "refine": 0.0})
+
+
+def _refinement_note(p, refined: bool) -> str:
+    """The ``refinement`` column of a network's row: empty, ``contour`` or ``contour: kept PnP (why)``."""
+    if not refined or p is None or p.refinement is None:
+        return ""
+    return "contour" if p.refinement["accepted"] else f"contour: kept PnP ({p.refinement['reason']})"
 
 
 def _has_pose(est: _Estimate) -> bool:
@@ -129,18 +139,19 @@ def _quality(ds: BopDataset, sample, lab, gt_id: int, est: _Estimate, pts: np.nd
     return {**s, "kp_err_px": kp_err, "mask_iou": metrics.mask_iou(est.mask, sample.masks_visib[gt_id])}
 
 
-def _labels(predictor, pixel_filter: str | None) -> dict:
+def _labels(predictor, pixel_filter: str | None, refined: bool = True) -> dict:
     """``filter``, ``method``, ``train_seed`` and ``model_notes`` of a row (``predictor`` None: the oracle)."""
     if predictor is None:
         return {"filter": "plain", "method": "oracle", "train_seed": None, "model_notes": ""}
-    return {"filter": pixel_filter, "method": predictor.label_for(pixel_filter),
+    return {"filter": pixel_filter, "method": predictor.label_for(pixel_filter, refined),
             "train_seed": predictor.meta.train_config.get("seed"),
             "model_notes": "; ".join(predictor.meta.extra.get("deviations") or [])}
 
 
 def _times(timing: dict[str, float], extra_ms: float) -> dict[str, float]:
     """``net_ms``, ``vote_ms``, ``pnp_ms`` and ``other_ms`` (preparation plus ``extra_ms``) of one estimate."""
-    return {"net_ms": timing.get("network", 0.0), "vote_ms": timing.get("voting", 0.0), "pnp_ms": timing.get("pnp", 0.0),
+    return {"net_ms": timing.get("network", 0.0), "vote_ms": timing.get("voting", 0.0),
+            "pnp_ms": timing.get("pnp", 0.0) + timing.get("refine", 0.0),
             "other_ms": timing.get("prepare", 0.0) + extra_ms}
 
 
@@ -162,8 +173,9 @@ class _Run:
 
 
 def _image_rows(run: _Run, sample, lab, variant: str, model_name: str, predictor, fname: str | None,
-                preds: dict, wall_s: float, load_ms: float) -> list[dict]:
-    """The rows of one method (a model voted with filter ``fname``, or the oracle) on the targets of one image."""
+                preds: dict, wall_s: float, load_ms: float, refined: bool = True) -> list[dict]:
+    """The rows of one method (a model voted with filter ``fname``, or the oracle) on the targets of one image
+    (``refined`` False: a refining model's poses before the refinement, an ablation row)."""
     ds, obj_id, protocol, pts, kp3d, mesh = run.ds, run.obj_id, run.protocol, run.pts, run.kp3d, run.mesh
     seed, reference, results_dir, overlays, saved = run.seed, run.reference, run.results_dir, run.overlays, run.saved
     info = ds.models.info(obj_id)
@@ -178,7 +190,7 @@ def _image_rows(run: _Run, sample, lab, variant: str, model_name: str, predictor
             wall_s += time.perf_counter() - t_metric
             t_metric = time.perf_counter()
         else:
-            est = _network_estimate(preds[obj_id], lab.camera.width, lab.camera.height)
+            est = _network_estimate(preds[obj_id], lab.camera.width, lab.camera.height, refined)
         quality = _quality(ds, sample, lab, gt_id, est, pts, len(kp3d) - 1)
         metric_ms = 1000 * (time.perf_counter() - t_metric)
         image_rows.append({
@@ -192,10 +204,12 @@ def _image_rows(run: _Run, sample, lab, variant: str, model_name: str, predictor
             "reference": reference or "",
             "R_est": format_vector(est.R if _has_pose(est) else None),
             "t_est_m": format_vector(est.t if _has_pose(est) else None),
-            **_labels(predictor, fname),
+            **_labels(predictor, fname, refined),
+            "refinement": _refinement_note(preds.get(obj_id) if predictor is not None else None, refined),
         })
         key = (variant, model_name)
-        ablation = predictor is not None and fname != predictor.filter.name  # another filter: same network
+        # another filter, or the poses before the refinement: the same network
+        ablation = predictor is not None and (fname != predictor.filter.name or not refined)
         if results_dir is not None and not ablation and saved.get(key, 0) < overlays:
             name = f"{info.name}_{lab.scene_id:06d}_{lab.im_id:06d}_{gt_id}.png"
             folder = overlays_dir(results_dir, protocol, variant, model_name)
@@ -249,14 +263,18 @@ def evaluate(
         for variant, model_name, predictor in methods:
             # one network run per image; each of the predictor's filters votes on its outputs
             runs = predictor.predict_all(sample.rgb, lab.camera) if predictor is not None else {None: []}
+            # a refining model is also scored with PnP's poses (the ablation row without the refinement)
+            stages = (True, False) if getattr(predictor, "refine", "none") != "none" else (True,)
             for fname, predictions in runs.items():
                 preds = {p.obj_id: p for p in predictions}
-                # a filter's time: the shared preparation and network, then its own voting and PnP
-                wall_s = sum(p.timings_ms["voting"] + p.timings_ms["pnp"] for p in predictions) / 1000
-                if predictions:
-                    wall_s += (predictions[0].timings_ms["prepare"] + predictions[0].timings_ms["network"]) / 1000
-                rows.extend(_image_rows(run, sample, lab, variant, model_name, predictor, fname, preds, wall_s,
-                                        load_ms / len(methods)))
+                for refined in stages:
+                    # a filter's time: the shared preparation and network, then its own voting, PnP (and refinement)
+                    wall_s = sum(p.timings_ms["voting"] + p.timings_ms["pnp"] + refined * p.timings_ms.get("refine", 0.0)
+                                 for p in predictions) / 1000
+                    if predictions:
+                        wall_s += (predictions[0].timings_ms["prepare"] + predictions[0].timings_ms["network"]) / 1000
+                    rows.extend(_image_rows(run, sample, lab, variant, model_name, predictor, fname, preds, wall_s,
+                                            load_ms / len(methods), refined))
             if bar:
                 bar.update(1)
     if bar:

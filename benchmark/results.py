@@ -27,6 +27,11 @@ the signed relative depth error, and the scored error of each half of the
 estimate with the other half true (the estimated rotation at the true
 translation, the estimated translation with the true rotation). Older rows
 read with them empty; the tables show "-" for such rows.
+
+Format 5 added :data:`FORMAT_5_COLUMNS`: the pose refinement after PnP
+(``refinement``: empty for PnP's own pose; ``contour``, the translation fitted
+to the mask's outline; ``contour: kept PnP (why)`` where the fit was refused).
+Older rows read with it empty (their poses are PnP's).
 """
 
 from __future__ import annotations
@@ -40,9 +45,9 @@ import pandas as pd
 from pvbench.dataset.atomic import atomic_write_text
 from pvbench.errors import PvbenchError
 
-RESULTS_FORMAT = 4
+RESULTS_FORMAT = 5
 #: The formats :func:`read_results` reads.
-READABLE_FORMATS = (1, 2, 3, 4)
+READABLE_FORMATS = (1, 2, 3, 4, 5)
 
 #: Columns and their meaning.
 COLUMNS: dict[str, str] = {
@@ -75,7 +80,7 @@ COLUMNS: dict[str, str] = {
     "cm5deg_pass": "under 5 cm and 5 deg",
     "net_ms": "network time per image",
     "vote_ms": "voting time",
-    "pnp_ms": "PnP time",
+    "pnp_ms": "PnP time (and the pose refinement's, where there is one)",
     "other_ms": "everything else: preprocessing, I/O, metrics",
     "device": "where the network ran",
     "reference": "the real dataset whose reported numbers the protocol is tabled beside: LINEMOD, LM-O or empty",
@@ -89,6 +94,7 @@ COLUMNS: dict[str, str] = {
     "depth_err_rel": "(estimated - true) distance along the optical axis, over the true one (signed; empty without a pose)",
     "addss_true_t_m": "the scored error (ADD(-S), m) of the estimated rotation at the true translation",
     "addss_true_r_m": "the scored error (ADD(-S), m) of the estimated translation with the true rotation",
+    "refinement": "the pose refinement after PnP: empty (none), 'contour', or 'contour: kept PnP (why)' where the fit was refused",
 }
 
 #: The columns format 1 lacks.
@@ -97,9 +103,11 @@ FORMAT_2_COLUMNS: tuple[str, ...] = ("reference", "R_est", "t_est_m", "time_s")
 FORMAT_3_COLUMNS: tuple[str, ...] = ("pose_accepted", "filter", "method", "train_seed", "model_notes")
 #: The columns formats 1 to 3 lack.
 FORMAT_4_COLUMNS: tuple[str, ...] = ("depth_err_rel", "addss_true_t_m", "addss_true_r_m")
+#: The columns formats 1 to 4 lack.
+FORMAT_5_COLUMNS: tuple[str, ...] = ("refinement",)
 #: Every column some older format lacks.
-NEWER_COLUMNS: tuple[str, ...] = FORMAT_2_COLUMNS + FORMAT_3_COLUMNS + FORMAT_4_COLUMNS
-_TEXT_COLUMNS = ("reason", "reference", "R_est", "t_est_m", "filter", "method", "model_notes")
+NEWER_COLUMNS: tuple[str, ...] = FORMAT_2_COLUMNS + FORMAT_3_COLUMNS + FORMAT_4_COLUMNS + FORMAT_5_COLUMNS
+_TEXT_COLUMNS = ("reason", "reference", "R_est", "t_est_m", "filter", "method", "model_notes", "refinement")
 
 
 def format_vector(values: np.ndarray | None) -> str:
@@ -155,7 +163,7 @@ def read_results(path: str | Path) -> pd.DataFrame:
             f"{path}: results format {formats} (pvbench {versions}) is not one this pvbench "
             f"reads ({', '.join(map(str, READABLE_FORMATS))}); re-run `pvbench evaluate`"
         )
-    for version, added in ((2, FORMAT_2_COLUMNS), (3, FORMAT_3_COLUMNS), (4, FORMAT_4_COLUMNS)):
+    for version, added in ((2, FORMAT_2_COLUMNS), (3, FORMAT_3_COLUMNS), (4, FORMAT_4_COLUMNS), (5, FORMAT_5_COLUMNS)):
         lacking = [c for c in added if c not in df.columns]
         if lacking and max(formats) >= version:
             raise PvbenchError(f"{path}: results format {max(formats)} without the columns {', '.join(lacking)}")

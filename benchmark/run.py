@@ -152,7 +152,7 @@ def _check_filters(pixel_filter: str | None, also: Sequence[str]) -> tuple[str |
 
 
 def _predictors(folder: Path, device: str | None, pixel_filter: str | None, also: tuple[str, ...],
-                pipeline: str = "auto", first_pass_mask: str = "all") -> list:
+                pipeline: str = "auto", first_pass_mask: str = "all", refine: str = "none") -> list:
     """The model's predictor: its own filter (or ``pixel_filter``), plus the ablation filters it supports,
     all voting on one network run per image.
 
@@ -161,16 +161,16 @@ def _predictors(folder: Path, device: str | None, pixel_filter: str | None, also
     """
     ckpt = folder / "checkpoint.pt"
     stamp = (ckpt.stat().st_mtime_ns, ckpt.stat().st_size) if ckpt.is_file() else None
-    return [_predictor(folder.resolve(), stamp, device, pixel_filter, also, pipeline, first_pass_mask)]
+    return [_predictor(folder.resolve(), stamp, device, pixel_filter, also, pipeline, first_pass_mask, refine)]
 
 
 @functools.lru_cache(maxsize=8)
 def _predictor(folder: Path, stamp: tuple[int, int] | None, device: str | None, pixel_filter: str | None,
-               also: tuple[str, ...], pipeline: str, first_pass_mask: str):
+               also: tuple[str, ...], pipeline: str, first_pass_mask: str, refine: str = "none"):
     from pvbench.pvnet.predict import Predictor
 
     return Predictor(folder, device=device, pixel_filter=pixel_filter, also_filters=also, pipeline=pipeline,
-                     first_pass_mask=first_pass_mask)
+                     first_pass_mask=first_pass_mask, refine=refine)
 
 
 def _scene_available(scene: str) -> bool:
@@ -216,6 +216,7 @@ def evaluate_protocols(
     pixel_filter: str | None = None,
     pipeline: str = "auto",
     first_pass_mask: str = "all",
+    refine: str = "none",
     also_filters: Sequence[str] = ("plain",),
     executor: str = "local",
     ray_address: str | None = None,
@@ -252,6 +253,11 @@ def evaluate_protocols(
         first_pass_mask: which pixels of a two-stage model's whole-image
             pass place its crop (:class:`~pvbench.pvnet.predict.Predictor`);
             other than ``"all"``, rows are labelled ``:first-MODE``.
+        refine: ``"contour"``: each two-stage model's translation refined by
+            its mask's outline (:mod:`pvbench.pvnet.contour`), rows labelled
+            ``:contour``, and the same poses before the refinement scored too
+            (the rows without the suffix); a model without the two-stage
+            pipeline is refused.
         executor, ray_address: ``"ray"`` scores each model and the oracle on
             each protocol and object as one Ray task (on the cluster at
             ``ray_address``, or a local instance with ``workers`` CPUs); the
@@ -297,8 +303,12 @@ def evaluate_protocols(
 
     if first_pass_mask not in FIRST_PASS_MASKS:
         raise PvbenchError(f"--first-pass-mask must be one of {', '.join(FIRST_PASS_MASKS)}, got {first_pass_mask!r}")
+    from pvbench.pvnet.contour import REFINEMENTS
+
+    if refine not in REFINEMENTS:
+        raise PvbenchError(f"--refine must be one of {', '.join(REFINEMENTS)}, got {refine!r}")
     kw = dict(oracle=oracle, count=count, out=out, device=device, overlays=overlays, filters=filters, pipeline=pipeline,
-              first_pass_mask=first_pass_mask)
+              first_pass_mask=first_pass_mask, refine=refine)
     if executor == "ray":
         all_rows = _run_jobs_on_ray(jobs, ray_address, workers, **kw)
     else:
@@ -365,7 +375,7 @@ def _protocol_jobs(protocol: Protocol, objects: list[str], models: list[_Model],
 
 def _run_job(job: _Job, model: tuple[str, str, Path] | None, *, oracle: bool, count: int | None, out: Path,
              device: str | None, overlays: int, filters: tuple[str | None, tuple[str, ...]], pipeline: str,
-             first_pass_mask: str = "all", progress: bool = True) -> list[dict]:
+             first_pass_mask: str = "all", refine: str = "none", progress: bool = True) -> list[dict]:
     """The rows of ``job``: every one of its models (``model`` None) or that one model, and the oracle if asked."""
     from pvbench.benchmark.evaluate import evaluate
     from pvbench.dataset.reader import BopDataset
@@ -373,7 +383,8 @@ def _run_job(job: _Job, model: tuple[str, str, Path] | None, *, oracle: bool, co
     data = BopDataset(job.data_root, job.data_split)
     chosen = job.models if model is None else (model,)
     predictors = [(variant, name, p) for variant, name, folder in chosen
-                  for p in _predictors(folder, device, *filters, pipeline=pipeline, first_pass_mask=first_pass_mask)]
+                  for p in _predictors(folder, device, *filters, pipeline=pipeline, first_pass_mask=first_pass_mask,
+                                       refine=refine)]
     return evaluate(data, job.obj_id, job.protocol, predictors, oracle=oracle, count=count, results_dir=out,
                     overlays=overlays, reference=job.reference, progress=progress)
 

@@ -28,6 +28,7 @@ from pvbench.errors import PvbenchError
 from pvbench.geometry.camera import Camera
 
 from .checkpoint import CheckpointMeta, load_model
+from .contour import REFINEMENTS, ContourConfig, fit_translation
 from .crops import CropSpec, apply_affine, crop_affine, invert_affine, projected_diameter, warp_image, warp_labels
 from .data import normalize_image, prepare_input
 from .pnp import PnPConfig, solve_pnp
@@ -47,8 +48,10 @@ class Prediction:
         keypoints: ``(K, 2)`` voted keypoints, NaN where a keypoint has no estimate.
         covariances: ``(K, 2, 2)`` px^2.
         mask: ``(h, w)`` bool predicted object mask at the network's resolution.
-        timings_ms: ``prepare``, ``network``, ``voting``, ``pnp``.
+        timings_ms: ``prepare``, ``network``, ``voting``, ``pnp`` (and ``refine`` where a refinement runs).
         n_pixels_used: ``(K,)`` pixels that voted for each keypoint (after the pixel filter).
+        t_pnp: PnP's translation (``t`` before a refinement; None without a pose).
+        refinement: what the pose refinement did (:meth:`ContourFit.as_dict`), None without one.
     """
 
     name: str
@@ -62,6 +65,8 @@ class Prediction:
     mask: np.ndarray
     timings_ms: dict[str, float] = field(default_factory=dict)
     n_pixels_used: np.ndarray | None = None
+    t_pnp: np.ndarray | None = None
+    refinement: dict | None = None
 
     @property
     def has_pose(self) -> bool:
@@ -87,6 +92,7 @@ class Prediction:
             "R": clean(self.R), "t_m": clean(self.t), "keypoints_2d": clean(self.keypoints),
             "keypoint_covariances_px2": clean(self.covariances), "timings_ms": self.timings_ms,
             "voting_pixels": None if self.n_pixels_used is None else [int(n) for n in self.n_pixels_used],
+            "t_pnp_m": clean(self.t_pnp), "refinement": self.refinement,
         }
 
 
@@ -156,6 +162,11 @@ class Predictor:
             same sum; up to three more network passes). False positives
             elsewhere in a cluttered scene then do not move the crop. The
             crop passes always vote with their whole mask.
+        refine: ``"none"`` (PnP's pose) or ``"contour"``: a two-stage
+            model's translation refined by the last crop's predicted mask
+            outline (:mod:`pvbench.pvnet.contour`, settings ``contour``); the
+            rotation stays PnP's, and PnP's translation is kept in
+            ``Prediction.t_pnp``.
 
     Two stages (:mod:`pvbench.pvnet.crops`): the first pass runs on the whole
     image at the model's input scale and votes with the main filter; each
@@ -172,7 +183,8 @@ class Predictor:
                  method: str = "uncertainty", seed: int = 0, pixel_filter: str | None = None,
                  also_filters: tuple[str, ...] = (), pipeline: str = "auto", second_passes: int = 2,
                  runtime: str = "torch", threads: int | None = None, precision: str = "fp32",
-                 first_pass_scale: float | None = None, first_pass_mask: str = "all"):
+                 first_pass_scale: float | None = None, first_pass_mask: str = "all", refine: str = "none",
+                 contour: ContourConfig = ContourConfig()):
         from .export import is_onnx_file
 
         if runtime not in RUNTIMES:
@@ -225,6 +237,12 @@ class Predictor:
         if first_pass_mask not in FIRST_PASS_MASKS:
             raise PvbenchError(f"unknown first_pass_mask {first_pass_mask!r}; known: {', '.join(FIRST_PASS_MASKS)}")
         self.first_pass_mask = first_pass_mask
+        if refine not in REFINEMENTS:
+            raise PvbenchError(f"unknown refine {refine!r}; known: {', '.join(REFINEMENTS)}")
+        if refine == "contour" and self.crop is None:
+            raise PvbenchError(f"{checkpoint}: refine 'contour' fits the outline of a second-pass crop's mask; it needs "
+                               f"the two-stage pipeline of a model trained on object-centric crops (--object-crop)")
+        self.refine, self.contour = refine, contour
         #: the whole-image pass's input (the model's own scale unless ``first_pass_scale`` is given)
         self.first_input = self.meta.input
         if first_pass_scale is not None:
@@ -259,8 +277,9 @@ class Predictor:
         """The method label of this predictor in results and tables (:func:`method_label`)."""
         return self.label_for(self.filter.name)
 
-    def label_for(self, pixel_filter: str) -> str:
-        """The method label of this model voted with ``pixel_filter``."""
+    def label_for(self, pixel_filter: str, refined: bool = True) -> str:
+        """The method label of this model voted with ``pixel_filter`` (``refined`` False: its poses before the
+        refinement, PnP's own)."""
         label = method_label(self.meta.variant, str(self.meta.train_config.get("strategy", "full")), pixel_filter)
         own = "two-stage" if self.meta.train_config.get("object_crop") else "full"
         label = label if self.pipeline == own else f"{label}:{self.pipeline}"
@@ -268,6 +287,8 @@ class Predictor:
             label += f":first{self.first_input.input_scale:g}"
         if self.pipeline == "two-stage" and self.first_pass_mask != "all":
             label += f":first-{self.first_pass_mask}"
+        if self.refine != "none" and refined:
+            label += f":{self.refine}"
         if self.runtime == "onnx":
             label += ":onnx-int8" if self.model.metadata.get("int8") else ":onnx"
         elif self.precision == "bf16":
@@ -415,6 +436,10 @@ class Predictor:
                      lambda p, inv=inv: apply_affine(_numpy(p), inv), np.array([1.0 / s, 1.0 / s]), None,
                      crop_to_image=inv, image_hw=rgb.shape[:2])
 
+    def _refine_time(self, ms: float) -> dict[str, float]:
+        """``{"refine": ms}`` for a refining predictor (its predictions' timings), else nothing."""
+        return {"refine": ms} if self.refine != "none" else {}
+
     def _poses(self, views: list[_View], camera: Camera, flt, shared: dict[str, float]) -> list[Prediction]:
         """Vote with ``flt`` and solve PnP for every object (one view each)."""
         out = []
@@ -424,7 +449,8 @@ class Predictor:
             if view.failed:
                 out.append(Prediction(ref.name, ref.id, False, view.failed, None, None, np.full((k, 2), np.nan),
                                       np.full((k, 2, 2), np.nan), np.zeros((camera.height, camera.width), bool),
-                                      {**shared, "voting": 0.0, "pnp": 0.0}, np.zeros(k, np.int64)))
+                                      {**shared, "voting": 0.0, "pnp": 0.0, **self._refine_time(0.0)},
+                                      np.zeros(k, np.int64)))
                 continue
             mask, votes, kps, cov, pose, (t_vote, t_pnp) = self._vote_and_solve(view, ref.id, camera, flt)
             if not pose.ok and votes.reason and pose.n_keypoints < self.pnp.min_keypoints:
@@ -433,9 +459,19 @@ class Predictor:
             if view.crop_to_image is not None:  # the crop's mask, back in the image
                 mask_np = warp_labels(mask_np.astype(np.uint8), view.crop_to_image, 0,
                                       size_wh=(camera.width, camera.height)) > 0
+            t_fit, refinement, t_refine = pose.t, None, 0.0
+            if self.refine == "contour" and pose.R is not None and view.crop_to_image is not None:
+                ta = time.perf_counter()
+                mesh = self.models.mesh(ref.id)
+                seg = view.outputs["seg"].detach().float().cpu()
+                fit = fit_translation(pose.R, pose.t, camera.K, invert_affine(view.crop_to_image), seg[1] - seg[0],
+                                      mesh.vertices, mesh.faces, self.contour)
+                t_fit, refinement, t_refine = fit.t, fit.as_dict(), 1000 * (time.perf_counter() - ta)
             out.append(Prediction(
-                ref.name, ref.id, bool(pose.ok), pose.reason if not pose.ok else "", pose.R, pose.t, kps, cov,
-                mask_np, {**shared, "voting": t_vote, "pnp": t_pnp}, votes.n_pixels_used.cpu().numpy(),
+                ref.name, ref.id, bool(pose.ok), pose.reason if not pose.ok else "", pose.R, t_fit, kps, cov,
+                mask_np, {**shared, "voting": t_vote, "pnp": t_pnp, **self._refine_time(t_refine)},
+                votes.n_pixels_used.cpu().numpy(),
+                pose.t, refinement,
             ))
         return out
 

@@ -119,6 +119,6 @@ def fake_results(seed: int = 0):
                         "method": variant,
                         "train_seed": None if variant == "oracle" else 0, "model_notes": "",
                         "depth_err_rel": 0.002 if ok else 0.06, "addss_true_t_m": 0.001 if ok else 0.02,
-                        "addss_true_r_m": err,
+                        "addss_true_r_m": err, "refinement": "",
                     })
     return pd.DataFrame(rows)

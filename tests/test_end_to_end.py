@@ -140,6 +140,7 @@ def test_evaluate_and_tables_bad_input(workspace, tmp_path):
     err = fail("evaluate", "--models", "pvnet-duck-tiny,nope")
     assert "no model named nope in" in err and "models there: cos-pvnet-duck-tiny, pvnet-duck-tiny, pvnet-vc-duck-tiny" in err
     assert "unknown pixel filter nope; known: plain" in fail("evaluate", "--filter", "nope")
+    assert "needs the two-stage pipeline" in fail("evaluate", "--refine", "contour", "--protocols", "lm", "--count", "1")
     # a real BOP folder (here a small cat-only one) that lacks the trained object
     from pvbench.dataset.models import open_models
     from pvbench.dataset.synthetic import make_dataset

@@ -64,6 +64,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default), the mask's largest region, its most consistently voting region, or the "
                              "crop that votes most consistently of its 4 largest regions' (rows labelled "
                              "':first-MODE')")
+    parser.add_argument("--refine", default="none", choices=("none", "contour"),
+                        help="contour: two-stage models' translations fitted to the outline of their predicted "
+                             "mask after PnP (rows labelled ':contour'; PnP's own poses are scored too, as the "
+                             "rows without it); default none")
     parser.add_argument("--filter", dest="pixel_filter", metavar="FILTER",
                         help="vote every model with this pixel filter (plain, pvnet-vc, cos-pvnet) instead of "
                              "its variant's own; rows labelled variant/FILTER")
@@ -83,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         bop_reference=parse_reference(args.bop_reference), out=args.out, device=args.device,
         oracle=not args.no_oracle, overlays=args.overlays, workers=args.workers, backend=args.backend,
         rerender=args.rerender, pixel_filter=args.pixel_filter, pipeline=args.pipeline,
-        first_pass_mask=args.first_pass_mask,
+        first_pass_mask=args.first_pass_mask, refine=args.refine,
         also_filters=() if args.also_filters.strip().lower() == "none" else _names(args.also_filters) or (),
         executor=args.executor, ray_address=args.ray_address,
     )

@@ -35,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--first-pass-mask", default="all", choices=("all", "largest", "voted", "verified"),
                         help="two-stage models: which object pixels of the whole-image pass place the crop "
                              "(pvbench evaluate --help)")
+    parser.add_argument("--refine", default="none", choices=("none", "contour"),
+                        help="contour: a two-stage model's translation fitted to the outline of its predicted mask "
+                             "after PnP (the JSON keeps PnP's as t_pnp_m, and what the fit did as refinement)")
 
 
 def _dataset_context(image: Path):
@@ -70,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
 
     predictor = Predictor(args.checkpoint, device=args.device, method=args.pnp, seed=args.seed,
                           pixel_filter=args.pixel_filter, pipeline=args.pipeline, runtime=args.runtime,
-                          threads=args.threads, first_pass_mask=args.first_pass_mask)
+                          threads=args.threads, first_pass_mask=args.first_pass_mask, refine=args.refine)
     results = []
     for image in args.images:
         rgb = read_rgb(image)

@@ -13,6 +13,7 @@ from pvbench.benchmark.results import (
     FORMAT_2_COLUMNS,
     FORMAT_3_COLUMNS,
     FORMAT_4_COLUMNS,
+    FORMAT_5_COLUMNS,
     RESULTS_FORMAT,
     parse_vector,
     protocol_references,
@@ -31,7 +32,8 @@ def test_write_results_without_a_column_is_a_user_facing_error(tmp_path: Path) -
 def test_a_format_1_file_reads_with_the_registered_reference_and_tables_the_same(tmp_path: Path) -> None:
     new = fake_results()
     write_results(tmp_path / "new" / "results.csv", new)
-    old = new.drop(columns=list(FORMAT_2_COLUMNS + FORMAT_3_COLUMNS + FORMAT_4_COLUMNS)).assign(results_format=1)
+    old = new.drop(columns=list(FORMAT_2_COLUMNS + FORMAT_3_COLUMNS + FORMAT_4_COLUMNS + FORMAT_5_COLUMNS)).assign(
+        results_format=1)
     (tmp_path / "old").mkdir()
     old.to_csv(tmp_path / "old" / "results.csv", index=False)
     df = read_results(tmp_path / "old" / "results.csv")
@@ -81,19 +83,24 @@ def test_protocol_order_is_the_registry_then_by_name() -> None:
 
 def test_a_format_without_its_columns_and_unknown_formats_are_refused(tmp_path: Path) -> None:
     p = tmp_path / "r.csv"
-    assert RESULTS_FORMAT == 4
+    assert RESULTS_FORMAT == 5
     fake_results().drop(columns=["time_s"]).to_csv(p, index=False)
-    with pytest.raises(PvbenchError, match="results format 4 without the columns time_s"):
+    with pytest.raises(PvbenchError, match="results format 5 without the columns time_s"):
         read_results(p)
     fake_results().drop(columns=["pose_accepted"]).to_csv(p, index=False)
-    with pytest.raises(PvbenchError, match="results format 4 without the columns pose_accepted"):
+    with pytest.raises(PvbenchError, match="results format 5 without the columns pose_accepted"):
         read_results(p)
     fake_results().drop(columns=["depth_err_rel"]).to_csv(p, index=False)
-    with pytest.raises(PvbenchError, match="results format 4 without the columns depth_err_rel"):
+    with pytest.raises(PvbenchError, match="results format 5 without the columns depth_err_rel"):
         read_results(p)
-    fake_results().drop(columns=list(FORMAT_3_COLUMNS + FORMAT_4_COLUMNS)).assign(results_format=2).to_csv(p, index=False)
+    fake_results().drop(columns=["refinement"]).to_csv(p, index=False)
+    with pytest.raises(PvbenchError, match="results format 5 without the columns refinement"):
+        read_results(p)
+    fake_results().drop(columns=list(FORMAT_5_COLUMNS)).assign(results_format=4).to_csv(p, index=False)
+    assert (read_results(p)["refinement"] == "").all()
+    fake_results().drop(columns=list(FORMAT_3_COLUMNS + FORMAT_4_COLUMNS + FORMAT_5_COLUMNS)).assign(results_format=2).to_csv(p, index=False)
     assert (read_results(p)["pose_accepted"]).all()
-    fake_results().drop(columns=list(FORMAT_4_COLUMNS)).assign(results_format=3).to_csv(p, index=False)
+    fake_results().drop(columns=list(FORMAT_4_COLUMNS + FORMAT_5_COLUMNS)).assign(results_format=3).to_csv(p, index=False)
     assert read_results(p)["depth_err_rel"].isna().all()
     fake_results().assign(results_format="x").to_csv(p, index=False)
     with pytest.raises(PvbenchError, match=r"results format \['x'\]"):

@@ -463,3 +463,50 @@ def test_the_packaged_encoder_fits_every_variant_of_the_cpu_profile() -> None:
         model = create_model(variant, width=cpu.width, num_keypoints=9)
         meta = load_encoder(model.encoder, Path(rec["path"]))
         assert meta["config"]["width"] == cpu.width and len(meta["objects"]) == 8
+
+
+# --- the contour fit after PnP ---------------------------------------------------------------
+
+
+def test_refine_contour_scores_both_poses_from_one_network_run(crop_model, duck_root) -> None:
+    from pvbench.benchmark.evaluate import evaluate
+
+    ds = BopDataset(duck_root, "train")
+    plain, refined = Predictor(crop_model, device="cpu"), Predictor(crop_model, device="cpu", refine="contour")
+    assert (plain.label, refined.label, refined.label_for("plain", refined=False)) == ("pvnet", "pvnet:contour", "pvnet")
+    sample, cam = ds.load(0, depth=False), ds.labels[0].camera
+    a = {p.obj_id: p for p in plain.predict(sample.rgb, cam)}
+    b = {p.obj_id: p for p in refined.predict(sample.rgb, cam)}
+    for obj_id, p in b.items():
+        # the same network and votes: PnP's pose is the unrefined predictor's, the rotation is kept
+        assert a[obj_id].refinement is None and np.array_equal(a[obj_id].t_pnp, a[obj_id].t)
+        if p.has_pose:
+            assert np.allclose(p.t_pnp, a[obj_id].t) and np.allclose(p.R, a[obj_id].R)
+            assert set(p.refinement) >= {"accepted", "reason", "scale", "shift_px", "inliers"}
+            # a refused fit keeps PnP's translation, an accepted one moves it
+            assert np.array_equal(p.t, p.t_pnp) == (not p.refinement["accepted"])
+            assert p.as_dict()["refinement"] == p.refinement and len(p.as_dict()["t_pnp_m"]) == 3
+    rows = evaluate(ds, DUCK, "lm", [("pvnet", "m", refined)], oracle=False, count=3, progress=False)
+    by = {}
+    for r in rows:
+        by.setdefault(r["method"], []).append(r)
+    assert set(by) == {"pvnet", "pvnet:contour"} and len(by["pvnet"]) == len(by["pvnet:contour"]) == 3
+    assert all(r["refinement"] == "" for r in by["pvnet"])
+    assert all(r["refinement"].startswith("contour") for r in by["pvnet:contour"] if r["pose_found"])
+    for r0, r1 in zip(by["pvnet"], by["pvnet:contour"]):  # the same rotation; PnP's own row without the fit's time
+        assert r0["R_est"] == r1["R_est"] and r0["pnp_ms"] <= r1["pnp_ms"]
+    with pytest.raises(PvbenchError, match="unknown refine 'icp'; known: none, contour"):
+        Predictor(crop_model, device="cpu", refine="icp")
+    with pytest.raises(PvbenchError, match="needs the two-stage pipeline"):
+        Predictor(crop_model, device="cpu", refine="contour", pipeline="full")
+
+
+@pytest.mark.parametrize("command", ["evaluate", "predict"])
+def test_cli_refine_choices_are_the_predictors(command: str) -> None:
+    from pvbench.cli import build_parser
+    from pvbench.pvnet.contour import REFINEMENTS
+
+    parser = build_parser([command])
+    sub = next(a for a in parser._actions if a.dest == "command").choices[command]
+    option = next(a for a in sub._actions if "--refine" in a.option_strings)
+    assert tuple(option.choices) == REFINEMENTS and option.default == REFINEMENTS[0] == "none"
