@@ -215,13 +215,22 @@ def accuracy_table(df: pd.DataFrame, protocol: str, ref_dataset: str | None, met
 
 
 def method_notes(sub: pd.DataFrame, methods: list[str]) -> list[str]:
-    """One footnote per method whose models depart from their papers (the rows' ``model_notes``)."""
-    if "model_notes" not in sub.columns:
-        return []
+    """One footnote per method whose models depart from their papers (the rows' ``model_notes``), and one per
+    method whose poses were refined after PnP (the rows' ``refinement``), with how often the fit was kept."""
     out = []
     for m in methods:
-        texts = sorted({t for v in sub.loc[sub["method"] == m, "model_notes"].astype(str) for t in split_notes(v) if t})
-        out += [f"{m}: {t}." for t in texts]
+        rows = sub[sub["method"] == m]
+        if "model_notes" in sub.columns:
+            texts = sorted({t for v in rows["model_notes"].astype(str) for t in split_notes(v) if t})
+            out += [f"{m}: {t}." for t in texts]
+        if "refinement" in sub.columns:
+            refined = rows["refinement"].astype(str)
+            refined = refined[(refined != "") & (refined != "nan")]
+            if len(refined):
+                kept = 100 * float((refined == "contour").mean())
+                out.append(f"{m}: PnP's rotation, and the translation fitted to the outline of the predicted mask "
+                           f"(the contour fit, kept for {kept:.0f}% of the targets with a pose; PnP's translation "
+                           f"for the others).")
     return out
 
 

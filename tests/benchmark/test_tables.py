@@ -134,6 +134,19 @@ def test_a_model_departing_from_its_papers_gets_a_footnote(tmp_path):
         assert "cos-pvnet: paper" not in md
 
 
+def test_a_refined_method_gets_a_footnote_with_how_often_the_fit_was_kept(tmp_path):
+    df = fake_results()
+    refined = df[df["variant"] == "pvnet"].assign(method="pvnet:contour", refinement="contour")
+    refined.loc[refined.index[::4], "refinement"] = "contour: kept PnP (only 10% of the outline fits the mask)"
+    write_results(tmp_path / "results.csv", pd.concat([df, refined], ignore_index=True))
+    build(read_results(tmp_path / "results.csv"), tmp_path / "out", {"lm": "LINEMOD", "lmo": "LM-O"}, None)
+    md = (tmp_path / "out" / "tables" / "lm-add.md").read_text()
+    assert "pvnet:contour (measured)" in md
+    assert "_pvnet:contour: PnP's rotation, and the translation fitted to the outline of the predicted mask " \
+           "(the contour fit, kept for 75% of the targets with a pose" in md
+    assert "_pvnet: PnP's rotation" not in md and "_cos-pvnet: PnP's" not in md
+
+
 def test_headline_csv_has_every_measured_cell_with_its_interval_and_seeds(tmp_path):
     df = fake_results()
     write_results(tmp_path / "results.csv", df)
