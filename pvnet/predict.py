@@ -267,6 +267,12 @@ class Predictor:
             self.keypoints_3d[ref.id] = self.models.keypoints(ref.id, k - 1)
             self.diameters[ref.id] = self.models.info(ref.id).diameter
             self.corners[ref.id] = np.asarray(self.models.mesh(ref.id).corners, dtype=np.float64)
+        if self.refine == "contour":  # the fit rasterises each object's mesh: fail now, not at the first image
+            for ref in self.meta.objects:
+                try:
+                    self.models.mesh(ref.id)
+                except PvbenchError as exc:
+                    raise PvbenchError(f"{checkpoint}: refine 'contour' needs the mesh of {ref.name}: {exc}") from None
 
     @property
     def variant(self) -> str:

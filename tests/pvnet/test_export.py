@@ -123,6 +123,18 @@ def test_predict_gives_the_same_json_with_either_runtime_and_the_metadata_stands
     # the training set gone, the export still predicts: keypoints and box travel in the file
     alone = Predictor(path, runtime="onnx", threads=1)
     assert np.allclose(alone.keypoints_3d[9], np.array(meta["keypoints_3d"]["9"]))
+    # the contour fit runs on either runtime's outputs, and the JSON keeps PnP's translation beside it
+    refined = {}
+    for runtime, ckpt in (("torch", models["pvnet"]), ("onnx", path)):
+        _ok(cli("predict", "--runtime", runtime, "--checkpoint", str(ckpt), str(image), "--refine", "contour",
+                "--json", str(tmp_path / f"{runtime}-refined.json")))
+        refined[runtime] = json.loads((tmp_path / f"{runtime}-refined.json").read_text())[0]["objects"][0]
+    for r in refined.values():
+        assert "refine" in r["timings_ms"] and (r["refinement"] is None) == (not r["pose_found"])
+        if r["pose_found"]:
+            assert len(r["t_pnp_m"]) == 3 and r["refinement"]["accepted"] == (r["t_m"] != r["t_pnp_m"])
+    if all(r["pose_found"] for r in refined.values()):
+        assert refined["onnx"]["refinement"]["accepted"] == refined["torch"]["refinement"]["accepted"]
 
 
 def test_int8_export_is_calibrated_and_labelled(trained, tmp_path) -> None:
