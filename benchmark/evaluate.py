@@ -103,18 +103,25 @@ def _oracle_estimate(sample, gt_id: int, kp3d: np.ndarray, T_gt: np.ndarray, K: 
 
 
 def _network_estimate(p, width: int, height: int, refined: bool = True) -> _Estimate:
-    """A network's estimate; ``refined`` False: its pose before the refinement (PnP's translation, no refinement time)."""
+    """A network's estimate; ``refined`` False: its pose before the refinement (PnP's, no refinement time)."""
     mask = cv2.resize(p.mask.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST) > 0
     if refined or p.refinement is None:
         return _Estimate(p.R, p.t, p.ok, p.reason, p.keypoints, mask, p.timings_ms)
-    return _Estimate(p.R, p.t_pnp, p.ok, p.reason, p.keypoints, mask, {**p.timings_ms, "refine": 0.0})
+    R = p.R_pnp if p.R_pnp is not None else p.R
+    return _Estimate(R, p.t_pnp, p.ok, p.reason, p.keypoints, mask, {**p.timings_ms, "refine": 0.0})
 
 
 def _refinement_note(p, refined: bool) -> str:
-    """The ``refinement`` column of a network's row: empty, ``contour`` or ``contour: kept PnP (why)``."""
+    """The ``refinement`` column of a network's row: empty; ``contour`` or ``contour: kept PnP (why)``; ``joint``,
+    ``joint: kept the contour fit (why)`` or ``joint: kept PnP (why)``."""
     if not refined or p is None or p.refinement is None:
         return ""
-    return "contour" if p.refinement["accepted"] else f"contour: kept PnP ({p.refinement['reason']})"
+    kind = p.refinement.get("kind", "contour")
+    if p.refinement["accepted"]:
+        return kind
+    if kind == "joint" and p.refinement["contour"]["accepted"]:
+        return f"joint: kept the contour fit ({p.refinement['reason']})"
+    return f"{kind}: kept PnP ({p.refinement['reason']})"
 
 
 def _has_pose(est: _Estimate) -> bool:

@@ -30,7 +30,9 @@ read with them empty; the tables show "-" for such rows.
 
 Format 5 added :data:`FORMAT_5_COLUMNS`: the pose refinement after PnP
 (``refinement``: empty for PnP's own pose; ``contour``, the translation fitted
-to the mask's outline; ``contour: kept PnP (why)`` where the fit was refused).
+to the mask's outline; ``contour: kept PnP (why)`` where the fit was refused;
+``joint``, rotation and translation fitted to the keypoints and the outline,
+or ``joint: kept the contour fit (why)`` / ``joint: kept PnP (why)``).
 Older rows read with it empty (their poses are PnP's).
 """
 
@@ -94,7 +96,8 @@ COLUMNS: dict[str, str] = {
     "depth_err_rel": "(estimated - true) distance along the optical axis, over the true one (signed; empty without a pose)",
     "addss_true_t_m": "the scored error (ADD(-S), m) of the estimated rotation at the true translation",
     "addss_true_r_m": "the scored error (ADD(-S), m) of the estimated translation with the true rotation",
-    "refinement": "the pose refinement after PnP: empty (none), 'contour', or 'contour: kept PnP (why)' where the fit was refused",
+    "refinement": "the pose refinement after PnP: empty (none); 'contour', or 'contour: kept PnP (why)' where the fit was "
+                  "refused; 'joint', or 'joint: kept the contour fit (why)' / 'joint: kept PnP (why)'",
 }
 
 #: The columns format 1 lacks.

@@ -53,6 +53,9 @@ class TrainBenchOptions:
         steps: timed training steps per profile and variant.
         paper_batch: batch of the ``paper`` profile on a CPU.
         data: also measure the data pipeline.
+        strategies: training strategies timed per profile and variant
+            (``full``; ``frozen-encoder`` skips the encoder's backward pass,
+            ``vc-head`` trains the last layer alone).
     """
 
     quick: bool = False
@@ -64,6 +67,7 @@ class TrainBenchOptions:
     steps: int = 3
     paper_batch: int = 2
     data: bool = True
+    strategies: tuple[str, ...] = ("full",)
 
 
 def _sync(device) -> None:
@@ -85,9 +89,11 @@ def _fake_batch(b: int, h: int, w: int, k: int, device):
     return image.to(device), mask.expand(b, h, w).contiguous().to(device), kps.to(device)
 
 
-def measure_train(variant: str, profile, device, steps: int, batch: int) -> dict[str, Any]:
-    """Images/s of ``steps`` optimisation steps after one warm-up step."""
+def measure_train(variant: str, profile, device, steps: int, batch: int, strategy: str = "full") -> dict[str, Any]:
+    """Images/s of ``steps`` optimisation steps after one warm-up step, the layers ``strategy`` freezes frozen."""
     import torch
+
+    from pvbench.pvnet.strategies import freeze_all_but, set_train_mode, trainable_modules
 
     from pvbench.pvnet.data import InputSpec, batch_vector_field
     from pvbench.pvnet.losses import total_loss
@@ -97,8 +103,12 @@ def measure_train(variant: str, profile, device, steps: int, batch: int) -> dict
     profile = profile.for_variant(variant)
     h, w = profile.crop
     torch.manual_seed(0)
-    model = create_model(variant, width=profile.width, num_keypoints=9, **dict(profile.model_options)).to(device).train()
-    opt = torch.optim.Adam(model.parameters(), lr=profile.lr)
+    model = create_model(variant, width=profile.width, num_keypoints=9, **dict(profile.model_options)).to(device)
+    trainable = trainable_modules(strategy)
+    if trainable is not None:
+        freeze_all_but(model, trainable)
+    set_train_mode(model, trainable)
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=profile.lr)
     image, mask, kps = _fake_batch(batch, h, w, 9, device)
     options = _loss_options(variant, InputSpec(profile.input_scale))
     weights = loss_weights_for(profile, 9)
@@ -122,8 +132,8 @@ def measure_train(variant: str, profile, device, steps: int, batch: int) -> dict
         _sync(device)
         times.append(time.perf_counter() - t)
     dt = sum(times)
-    return {"variant": variant, "profile": profile.name, "crop": list(profile.crop), "width": profile.width,
-            "precision": "bf16" if amp else "fp32",
+    return {"variant": variant, "profile": profile.name, "strategy": strategy, "crop": list(profile.crop),
+            "width": profile.width, "precision": "bf16" if amp else "fp32",
             "batch": batch, "profile_batch": profile.batch_size, "steps": steps,
             "images_per_s": batch * steps / dt, "images_per_s_best": batch / min(times), "s_per_step": dt / steps}
 
@@ -193,6 +203,7 @@ def run(opts: TrainBenchOptions) -> dict[str, Any]:
 
     from pvbench.errors import PvbenchError
     from pvbench.pvnet.registry import list_variants
+    from pvbench.pvnet.strategies import STRATEGIES
     from pvbench.pvnet.train import PROFILES, get_profile, resolve_device
 
     device = resolve_device(opts.device)
@@ -201,6 +212,9 @@ def run(opts: TrainBenchOptions) -> dict[str, Any]:
     for v in variants:
         if v not in known:
             raise PvbenchError(f"unknown network variant '{v}'; known variants: {', '.join(known)}")
+    for st in opts.strategies:
+        if st not in STRATEGIES:
+            raise PvbenchError(f"unknown training strategy '{st}'; known: {', '.join(STRATEGIES)}")
     profile_names = list(opts.profiles) if opts.profiles else list(PROFILES)
     profiles = [get_profile(p) for p in profile_names]
     resolutions = RESOLUTIONS
@@ -221,17 +235,23 @@ def run(opts: TrainBenchOptions) -> dict[str, Any]:
     results: dict[str, Any] = {"machine": info, "train": [], "data": [], "forward": []}
 
     print("\ntraining throughput (random inputs; forward + loss + backward + Adam)")
-    print("| profile | variant | crop | width | batch | precision | images/s (mean) | images/s (best step) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| profile | variant | strategy | crop | width | batch | precision | images/s (mean) | images/s (best step) "
+          "| time over full |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for profile in profiles:
         for variant in variants:
             p = profile.for_variant(variant)
             batch = p.batch_size if device.type == "cuda" or p.name != "paper" else min(p.batch_size, opts.paper_batch)
-            r = measure_train(variant, p, device, steps, batch)
-            results["train"].append(r)
-            note = "" if batch == p.batch_size else f" (of {p.batch_size})"
-            print(f"| {p.name} | {variant} | {p.crop[0]}x{p.crop[1]} | {p.width:g} | {batch}{note} | {r['precision']} | "
-                  f"{r['images_per_s']:.1f} | {r['images_per_s_best']:.1f} |", flush=True)
+            full = None
+            for st in opts.strategies:
+                r = measure_train(variant, p, device, steps, batch, st)
+                results["train"].append(r)
+                full = r["s_per_step"] if st == "full" else full
+                ratio = f"{r['s_per_step'] / full:.2f}" if full else "-"
+                note = "" if batch == p.batch_size else f" (of {p.batch_size})"
+                print(f"| {p.name} | {variant} | {st} | {p.crop[0]}x{p.crop[1]} | {p.width:g} | {batch}{note} | "
+                      f"{r['precision']} | {r['images_per_s']:.1f} | {r['images_per_s_best']:.1f} | {ratio} |",
+                      flush=True)
 
     if not opts.quick:  # reference points: PVNet at 128x128, full and half width, batch 8
         import dataclasses
@@ -241,8 +261,8 @@ def run(opts: TrainBenchOptions) -> dict[str, Any]:
                                       batch_size=8, amp="none")
             r = measure_train("pvnet", ref, device, steps, 8)
             results["train"].append(r)
-            print(f"| (reference) | pvnet | 128x128 | {width:g} | 8 | fp32 | {r['images_per_s']:.1f} | "
-                  f"{r['images_per_s_best']:.1f} |", flush=True)
+            print(f"| (reference) | pvnet | full | 128x128 | {width:g} | 8 | fp32 | {r['images_per_s']:.1f} | "
+                  f"{r['images_per_s_best']:.1f} | - |", flush=True)
 
     if opts.data:
         from pvbench.dataset.models import open_models

@@ -226,11 +226,19 @@ def method_notes(sub: pd.DataFrame, methods: list[str]) -> list[str]:
         if "refinement" in sub.columns:
             refined = rows["refinement"].astype(str)
             refined = refined[(refined != "") & (refined != "nan")]
-            if len(refined):
-                kept = 100 * float((refined == "contour").mean())
+            contour = refined[refined.str.startswith("contour")]
+            if len(contour):
+                kept = 100 * float((contour == "contour").mean())
                 out.append(f"{m}: PnP's rotation, and the translation fitted to the outline of the predicted mask "
                            f"(the contour fit, kept for {kept:.0f}% of the targets with a pose; PnP's translation "
                            f"for the others).")
+            joint = refined[refined.str.startswith("joint")]
+            if len(joint):
+                kept = 100 * float((joint == "joint").mean())
+                fallback = 100 * float(joint.str.startswith("joint: kept the contour fit").mean())
+                out.append(f"{m}: rotation and translation fitted to the voted keypoints and the outline of the "
+                           f"predicted mask together (the joint fit, kept for {kept:.0f}% of the targets with a pose; "
+                           f"the contour fit at PnP's rotation for {fallback:.0f}%, PnP's pose for the others).")
     return out
 
 

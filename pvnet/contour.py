@@ -53,10 +53,11 @@ from scipy.optimize import minimize
 from pvbench.errors import PvbenchError
 from pvbench.geometry.raster import rasterize_silhouette
 
-__all__ = ["REFINEMENTS", "ContourConfig", "ContourFit", "fit_translation"]
+__all__ = ["REFINEMENTS", "ContourConfig", "ContourFit", "MaskEdges", "fit_translation", "mask_edges"]
 
-#: pose refinements after PnP: ``none`` (PnP's pose) or ``contour`` (this module)
-REFINEMENTS = ("none", "contour")
+#: pose refinements after PnP: ``none`` (PnP's pose), ``contour`` (this module) or ``joint``
+#: (:mod:`pvbench.pvnet.joint`: rotation and translation from the keypoints and the outline)
+REFINEMENTS = ("none", "contour", "joint")
 
 
 @dataclass(frozen=True)
@@ -149,6 +150,49 @@ def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
             + img[y0 + 1, x0] * (1 - fx) * fy + img[y0 + 1, x0 + 1] * fx * fy)
 
 
+@dataclass(frozen=True)
+class MaskEdges:
+    """The predicted mask's outline in a supersampled view, what both fits compare silhouettes with.
+
+    Attributes:
+        view_hw: the view's size before supersampling.
+        mask: ``(h f, w f)`` bool, the upsampled logit > 0.
+        boundary: its outline pixels.
+        dist: each pixel's distance to the nearest outline pixel (supersampled pixels).
+        labels: the nearest outline pixel's label (``cv2.DIST_LABEL_PIXEL``), an index of ``normal``.
+        normal: ``(labels.max() + 1, 2)`` outward unit normal of the outline at each labelled pixel.
+    """
+
+    view_hw: tuple[int, int]
+    mask: np.ndarray
+    boundary: np.ndarray
+    dist: np.ndarray
+    labels: np.ndarray
+    normal: np.ndarray
+
+
+def mask_edges(logit: torch.Tensor | np.ndarray, f: int) -> MaskEdges | None:
+    """:class:`MaskEdges` of a ``(h, w)`` foreground-minus-background logit upsampled ``f`` times (bilinearly);
+    None when the mask has (almost) no outline."""
+    lg = torch.as_tensor(logit, dtype=torch.float32)
+    h, w = lg.shape
+    up = torch.nn.functional.interpolate(lg[None, None], size=(h * f, w * f), mode="bilinear", align_corners=False)
+    field = up[0, 0].numpy().astype(np.float64)
+    mask = field > 0
+    boundary = _outline(mask)
+    if boundary.sum() < 8:
+        return None
+    dist, labels = cv2.distanceTransformWithLabels((~boundary).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5,
+                                                   labelType=cv2.DIST_LABEL_PIXEL)
+    # the outward normal of the mask's outline at each of its pixels, by label (the logit falls outwards)
+    gy, gx = np.gradient(cv2.GaussianBlur(field, (0, 0), f / 2))
+    by, bx = np.nonzero(boundary)
+    normal = np.zeros((labels.max() + 1, 2))
+    g = -np.stack([gx[by, bx], gy[by, bx]], 1)
+    normal[labels[by, bx]] = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+    return MaskEdges((h, w), mask, boundary, dist.astype(np.float64), labels, normal)
+
+
 def _supersampled_intrinsics(K_view: np.ndarray, f: int) -> np.ndarray:
     """``K`` of the view at ``f`` times its resolution (pixel centres at integers, as OpenCV and torch's
     ``align_corners=False`` resampling place them)."""
@@ -178,23 +222,11 @@ def fit_translation(R: np.ndarray, t: np.ndarray, K: np.ndarray, image_to_view: 
 
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and t[2] > 0):
         return keep("no finite pose in front of the camera")
-    lg = torch.as_tensor(logit, dtype=torch.float32)
-    h, w = lg.shape
-    up = torch.nn.functional.interpolate(lg[None, None], size=(h * f, w * f), mode="bilinear", align_corners=False)
-    field = up[0, 0].numpy().astype(np.float64)
-    mask = field > 0
-    boundary = _outline(mask)
-    if boundary.sum() < 8:
+    edges = mask_edges(logit, f)
+    if edges is None:
         return keep("the predicted mask has no outline in the view")
-    dist, labels = cv2.distanceTransformWithLabels((~boundary).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5,
-                                                   labelType=cv2.DIST_LABEL_PIXEL)
-    dist = dist.astype(np.float64)
-    # the outward normal of the mask's outline at each of its pixels, by label (the logit falls outwards)
-    gy, gx = np.gradient(cv2.GaussianBlur(field, (0, 0), f / 2))
-    by, bx = np.nonzero(boundary)
-    mask_normal = np.zeros((labels.max() + 1, 2))
-    g = -np.stack([gx[by, bx], gy[by, bx]], 1)
-    mask_normal[labels[by, bx]] = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+    h, w = edges.view_hw
+    boundary, dist, labels, mask_normal = edges.boundary, edges.dist, edges.labels, edges.normal
     A = np.vstack([np.asarray(image_to_view, np.float64), [0.0, 0.0, 1.0]])
     Kf = _supersampled_intrinsics(A @ np.asarray(K, np.float64), f)
     Kf_inv = np.linalg.inv(Kf)

@@ -29,6 +29,7 @@ from pvbench.geometry.camera import Camera
 
 from .checkpoint import CheckpointMeta, load_model
 from .contour import REFINEMENTS, ContourConfig, fit_translation
+from .joint import JointConfig, fit_pose, surface_points
 from .crops import CropSpec, apply_affine, crop_affine, invert_affine, projected_diameter, warp_image, warp_labels
 from .data import normalize_image, prepare_input
 from .pnp import PnPConfig, solve_pnp
@@ -51,7 +52,9 @@ class Prediction:
         timings_ms: ``prepare``, ``network``, ``voting``, ``pnp`` (and ``refine`` where a refinement runs).
         n_pixels_used: ``(K,)`` pixels that voted for each keypoint (after the pixel filter).
         t_pnp: PnP's translation (``t`` before a refinement; None without a pose).
-        refinement: what the pose refinement did (:meth:`ContourFit.as_dict`), None without one.
+        refinement: what the pose refinement did (:meth:`ContourFit.as_dict` or
+            :meth:`JointFit.as_dict`, with ``kind``), None without one.
+        R_pnp: PnP's rotation (``R`` before a ``joint`` refinement; None without a pose).
     """
 
     name: str
@@ -67,6 +70,7 @@ class Prediction:
     n_pixels_used: np.ndarray | None = None
     t_pnp: np.ndarray | None = None
     refinement: dict | None = None
+    R_pnp: np.ndarray | None = None
 
     @property
     def has_pose(self) -> bool:
@@ -92,7 +96,7 @@ class Prediction:
             "R": clean(self.R), "t_m": clean(self.t), "keypoints_2d": clean(self.keypoints),
             "keypoint_covariances_px2": clean(self.covariances), "timings_ms": self.timings_ms,
             "voting_pixels": None if self.n_pixels_used is None else [int(n) for n in self.n_pixels_used],
-            "t_pnp_m": clean(self.t_pnp), "refinement": self.refinement,
+            "t_pnp_m": clean(self.t_pnp), "R_pnp": clean(self.R_pnp), "refinement": self.refinement,
         }
 
 
@@ -162,11 +166,13 @@ class Predictor:
             same sum; up to three more network passes). False positives
             elsewhere in a cluttered scene then do not move the crop. The
             crop passes always vote with their whole mask.
-        refine: ``"none"`` (PnP's pose) or ``"contour"``: a two-stage
+        refine: ``"none"`` (PnP's pose); ``"contour"``: a two-stage
             model's translation refined by the last crop's predicted mask
-            outline (:mod:`pvbench.pvnet.contour`, settings ``contour``); the
-            rotation stays PnP's, and PnP's translation is kept in
-            ``Prediction.t_pnp``.
+            outline (:mod:`pvbench.pvnet.contour`, settings ``contour``), the
+            rotation staying PnP's; ``"joint"``: rotation and translation
+            fitted to the voted keypoints and that outline together, then
+            the contour fit again (:mod:`pvbench.pvnet.joint`, settings
+            ``joint``). PnP's pose is kept in ``Prediction.R_pnp`` / ``t_pnp``.
 
     Two stages (:mod:`pvbench.pvnet.crops`): the first pass runs on the whole
     image at the model's input scale and votes with the main filter; each
@@ -184,7 +190,7 @@ class Predictor:
                  also_filters: tuple[str, ...] = (), pipeline: str = "auto", second_passes: int = 2,
                  runtime: str = "torch", threads: int | None = None, precision: str = "fp32",
                  first_pass_scale: float | None = None, first_pass_mask: str = "all", refine: str = "none",
-                 contour: ContourConfig = ContourConfig()):
+                 contour: ContourConfig = ContourConfig(), joint: JointConfig = JointConfig()):
         from .export import is_onnx_file
 
         if runtime not in RUNTIMES:
@@ -239,10 +245,11 @@ class Predictor:
         self.first_pass_mask = first_pass_mask
         if refine not in REFINEMENTS:
             raise PvbenchError(f"unknown refine {refine!r}; known: {', '.join(REFINEMENTS)}")
-        if refine == "contour" and self.crop is None:
-            raise PvbenchError(f"{checkpoint}: refine 'contour' fits the outline of a second-pass crop's mask; it needs "
+        if refine != "none" and self.crop is None:
+            raise PvbenchError(f"{checkpoint}: refine '{refine}' fits the outline of a second-pass crop's mask; it needs "
                                f"the two-stage pipeline of a model trained on object-centric crops (--object-crop)")
-        self.refine, self.contour = refine, contour
+        self.refine, self.contour, self.joint = refine, contour, joint
+        self._surfaces: dict[int, np.ndarray] = {}
         #: the whole-image pass's input (the model's own scale unless ``first_pass_scale`` is given)
         self.first_input = self.meta.input
         if first_pass_scale is not None:
@@ -267,12 +274,14 @@ class Predictor:
             self.keypoints_3d[ref.id] = self.models.keypoints(ref.id, k - 1)
             self.diameters[ref.id] = self.models.info(ref.id).diameter
             self.corners[ref.id] = np.asarray(self.models.mesh(ref.id).corners, dtype=np.float64)
-        if self.refine == "contour":  # the fit rasterises each object's mesh: fail now, not at the first image
+        if self.refine != "none":  # the fit rasterises each object's mesh: fail now, not at the first image
             for ref in self.meta.objects:
                 try:
-                    self.models.mesh(ref.id)
+                    mesh = self.models.mesh(ref.id)
                 except PvbenchError as exc:
-                    raise PvbenchError(f"{checkpoint}: refine 'contour' needs the mesh of {ref.name}: {exc}") from None
+                    raise PvbenchError(f"{checkpoint}: refine '{self.refine}' needs the mesh of {ref.name}: {exc}") from None
+                if self.refine == "joint":
+                    self._surfaces[ref.id] = surface_points(mesh.vertices, mesh.faces, joint.samples)
 
     @property
     def variant(self) -> str:
@@ -465,19 +474,26 @@ class Predictor:
             if view.crop_to_image is not None:  # the crop's mask, back in the image
                 mask_np = warp_labels(mask_np.astype(np.uint8), view.crop_to_image, 0,
                                       size_wh=(camera.width, camera.height)) > 0
-            t_fit, refinement, t_refine = pose.t, None, 0.0
-            if self.refine == "contour" and pose.R is not None and view.crop_to_image is not None:
+            R_fit, t_fit, refinement, t_refine = pose.R, pose.t, None, 0.0
+            if self.refine != "none" and pose.R is not None and view.crop_to_image is not None:
                 ta = time.perf_counter()
                 mesh = self.models.mesh(ref.id)
                 seg = view.outputs["seg"].detach().float().cpu()
-                fit = fit_translation(pose.R, pose.t, camera.K, invert_affine(view.crop_to_image), seg[1] - seg[0],
-                                      mesh.vertices, mesh.faces, self.contour)
-                t_fit, refinement, t_refine = fit.t, fit.as_dict(), 1000 * (time.perf_counter() - ta)
+                to_view = invert_affine(view.crop_to_image)
+                if self.refine == "joint":
+                    fit = fit_pose(pose.R, pose.t, camera.K, to_view, seg[1] - seg[0], mesh.vertices, mesh.faces,
+                                   self.keypoints_3d[ref.id], kps, cov, self.contour, self.joint,
+                                   self._surfaces[ref.id], self.pnp)
+                    R_fit = fit.R
+                else:
+                    fit = fit_translation(pose.R, pose.t, camera.K, to_view, seg[1] - seg[0],
+                                          mesh.vertices, mesh.faces, self.contour)
+                t_fit, refinement, t_refine = fit.t, {"kind": self.refine, **fit.as_dict()}, 1000 * (time.perf_counter() - ta)
             out.append(Prediction(
-                ref.name, ref.id, bool(pose.ok), pose.reason if not pose.ok else "", pose.R, t_fit, kps, cov,
+                ref.name, ref.id, bool(pose.ok), pose.reason if not pose.ok else "", R_fit, t_fit, kps, cov,
                 mask_np, {**shared, "voting": t_vote, "pnp": t_pnp, **self._refine_time(t_refine)},
                 votes.n_pixels_used.cpu().numpy(),
-                pose.t, refinement,
+                pose.t, refinement, pose.R,
             ))
         return out
 

@@ -29,14 +29,20 @@ from .checkpoint import CheckpointMeta, load_checkpoint
 
 __all__ = ["STRATEGIES", "STRATEGY_SETTINGS", "freeze_all_but", "init_from", "set_train_mode", "trainable_modules"]
 
-STRATEGIES = ("full", "vc-head")
+STRATEGIES = ("full", "vc-head", "frozen-encoder")
 #: Profile settings a strategy changes (before the user's overrides).
-STRATEGY_SETTINGS: Mapping[str, Mapping[str, Any]] = {"full": {}, "vc-head": {"lr": 5e-3}}
+STRATEGY_SETTINGS: Mapping[str, Mapping[str, Any]] = {"full": {}, "vc-head": {"lr": 5e-3}, "frozen-encoder": {}}
+#: The modules that ``frozen-encoder`` trains: every top-level module of a variant but the encoder.
+BEYOND_ENCODER = ("bottleneck", "decoder", "refine", "head")
 
 
 def trainable_modules(strategy: str) -> tuple[str, ...] | None:
     """The modules a strategy trains (``None``: every one)."""
-    return ("head",) if strategy == "vc-head" else None
+    if strategy == "vc-head":
+        return ("head",)
+    if strategy == "frozen-encoder":
+        return BEYOND_ENCODER
+    return None
 
 
 def freeze_all_but(model: nn.Module, trainable: Sequence[str]) -> list[str]:

@@ -119,7 +119,7 @@ class TrainOptions:
         device: ``"auto"`` (CUDA when present), ``"cpu"``, ``"cuda"``, ``"cuda:1"`` ...
         deterministic: deterministic algorithms (bit-identical on CPU).
         seed: seed of weights, data order and augmentation.
-        strategy: ``"full"`` or ``"vc-head"`` (:mod:`pvbench.pvnet.strategies`).
+        strategy: ``"full"``, ``"vc-head"`` or ``"frozen-encoder"`` (:mod:`pvbench.pvnet.strategies`).
         init_from: a checkpoint whose weights start this run.
         backbone_weights: a torchvision-layout ResNet-18 state dict for the encoder.
         num_keypoints: K including the centre.
@@ -434,6 +434,10 @@ def _setup(opts: TrainOptions) -> _Setup:
     loss_weights = loss_weights_for(profile, opts.num_keypoints)
     init_info, backbone = _weight_files(opts)
     encoder = encoder_record(profile.encoder) if backbone is None and init_info is None else None
+    if opts.strategy == "frozen-encoder" and encoder is None and backbone is None and init_info is None:
+        raise PvbenchError(f"strategy 'frozen-encoder' keeps the encoder as it starts, and the '{profile.name}' "
+                           "profile starts it at random: give --encoder NAME|FILE, --init-from CHECKPOINT or "
+                           "--backbone-weights FILE")
     run_config = {
         "variant": opts.variant, "objects": names, "object_ids": obj_ids, "model": model_config,
         "profile": profile.to_dict(), "input": spec.to_dict(), "seed": opts.seed, "strategy": opts.strategy,

@@ -90,6 +90,9 @@ def _train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--paper-batch", type=int, default=2,
                         help="batch of the paper profile on a CPU (2; its own 32 / 20 on a GPU)")
     parser.add_argument("--no-data", action="store_true", help="skip the data-pipeline measurement")
+    parser.add_argument("--strategies", default="full",
+                        help="comma-separated training strategies to time, e.g. full,frozen-encoder (full); the "
+                             "table gives each one's step time over the full step's")
 
 
 def _train_run(args: argparse.Namespace) -> int:
@@ -98,6 +101,7 @@ def _train_run(args: argparse.Namespace) -> int:
     run(TrainBenchOptions(
         quick=args.quick, json=args.json, variants=_list(args.variants), profiles=_list(args.profiles),
         device=args.device, reps=args.reps, steps=args.steps, paper_batch=args.paper_batch, data=not args.no_data,
+        strategies=tuple(_list(args.strategies) or ("full",)),
     ))
     return 0
 

@@ -64,10 +64,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default), the mask's largest region, its most consistently voting region, or the "
                              "crop that votes most consistently of its 4 largest regions' (rows labelled "
                              "':first-MODE')")
-    parser.add_argument("--refine", default="none", choices=("none", "contour"),
+    parser.add_argument("--refine", default="none", choices=("none", "contour", "joint"),
                         help="contour: two-stage models' translations fitted to the outline of their predicted "
-                             "mask after PnP (rows labelled ':contour'; PnP's own poses are scored too, as the "
-                             "rows without it); default none")
+                             "mask after PnP; joint: rotation and translation fitted to the voted keypoints and "
+                             "that outline together (rows labelled ':contour' / ':joint'; PnP's own poses are "
+                             "scored too, as the rows without it); default none")
     parser.add_argument("--filter", dest="pixel_filter", metavar="FILTER",
                         help="vote every model with this pixel filter (plain, pvnet-vc, cos-pvnet) instead of "
                              "its variant's own; rows labelled variant/FILTER")

@@ -35,9 +35,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--first-pass-mask", default="all", choices=("all", "largest", "voted", "verified"),
                         help="two-stage models: which object pixels of the whole-image pass place the crop "
                              "(pvbench evaluate --help)")
-    parser.add_argument("--refine", default="none", choices=("none", "contour"),
+    parser.add_argument("--refine", default="none", choices=("none", "contour", "joint"),
                         help="contour: a two-stage model's translation fitted to the outline of its predicted mask "
-                             "after PnP (the JSON keeps PnP's as t_pnp_m, and what the fit did as refinement)")
+                             "after PnP; joint: rotation and translation fitted to the voted keypoints and that "
+                             "outline together (the JSON keeps PnP's pose as R_pnp / t_pnp_m, and what the fit did "
+                             "as refinement)")
 
 
 def _dataset_context(image: Path):

@@ -90,9 +90,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--no-augment", action="store_true", help="no augmentation (centred crops)")
     g.add_argument("--num-keypoints", type=int, default=9, help="keypoints incl. the centre (9)")
     s = parser.add_argument_group("initialisation")
-    s.add_argument("--strategy", default="full", choices=("full", "vc-head"),
+    s.add_argument("--strategy", default="full", choices=("full", "vc-head", "frozen-encoder"),
                    help="full: train every layer; vc-head: the spherical-robot paper's PVNet-VC training "
-                        "(freeze all but the last layer, Adam 5e-3), needs --init-from")
+                        "(freeze all but the last layer, Adam 5e-3), needs --init-from; frozen-encoder: keep "
+                        "the (pretrained) encoder fixed and train the rest, each step about 1.8x cheaper")
     s.add_argument("--init-from", type=Path, help="start from this checkpoint's weights (e.g. a trained pvnet)")
     s.add_argument("--encoder", metavar="NAME|FILE",
                    help="start the encoder from this pretrained encoder: 'geometry' (packaged, `pvbench pretrain`), "

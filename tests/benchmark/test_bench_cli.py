@@ -18,6 +18,7 @@ from pvbench.cli import main
         (["bench", "vote", "--sizes", "10"], "--sizes must be in 50..200000 pixels, got '10'"),
         (["bench", "vote", "--sizes", "a,b"], "--sizes 'a,b': expected comma-separated whole numbers"),
         (["bench", "train", "--variants", "yolo", "--quick", "--no-data"], "unknown network variant 'yolo'"),
+        (["bench", "train", "--strategies", "thaw", "--quick", "--no-data"], "unknown training strategy 'thaw'"),
     ],
 )
 def test_bad_options_are_one_line_errors(argv: list[str], message: str, capsys) -> None:

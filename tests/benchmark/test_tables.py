@@ -147,6 +147,20 @@ def test_a_refined_method_gets_a_footnote_with_how_often_the_fit_was_kept(tmp_pa
     assert "_pvnet: PnP's rotation" not in md and "_cos-pvnet: PnP's" not in md
 
 
+def test_a_joint_fit_footnote_says_how_often_each_pose_was_used(tmp_path):
+    df = fake_results()
+    joint = df[df["variant"] == "pvnet"].assign(method="pvnet:joint", refinement="joint")
+    joint.loc[joint.index[::4], "refinement"] = "joint: kept the contour fit (the rotation moved 12.0 deg from PnP's)"
+    joint.loc[joint.index[1::4], "refinement"] = "joint: kept PnP (the contour fit at PnP's rotation was refused (x))"
+    write_results(tmp_path / "results.csv", pd.concat([df, joint], ignore_index=True))
+    build(read_results(tmp_path / "results.csv"), tmp_path / "out", {"lm": "LINEMOD", "lmo": "LM-O"}, None)
+    md = (tmp_path / "out" / "tables" / "lm-add.md").read_text()
+    assert "_pvnet:joint: rotation and translation fitted to the voted keypoints and the outline of the predicted " \
+           "mask together (the joint fit, kept for 50% of the targets with a pose; the contour fit at PnP's rotation " \
+           "for 25%, PnP's pose for the others)" in md
+    assert "the contour fit, kept for" not in md
+
+
 def test_headline_csv_has_every_measured_cell_with_its_interval_and_seeds(tmp_path):
     df = fake_results()
     write_results(tmp_path / "results.csv", df)

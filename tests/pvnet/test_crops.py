@@ -495,10 +495,43 @@ def test_refine_contour_scores_both_poses_from_one_network_run(crop_model, duck_
     assert all(r["refinement"].startswith("contour") for r in by["pvnet:contour"] if r["pose_found"])
     for r0, r1 in zip(by["pvnet"], by["pvnet:contour"]):  # the same rotation; PnP's own row without the fit's time
         assert r0["R_est"] == r1["R_est"] and r0["pnp_ms"] <= r1["pnp_ms"]
-    with pytest.raises(PvbenchError, match="unknown refine 'icp'; known: none, contour"):
+    with pytest.raises(PvbenchError, match="unknown refine 'icp'; known: none, contour, joint"):
         Predictor(crop_model, device="cpu", refine="icp")
     with pytest.raises(PvbenchError, match="needs the two-stage pipeline"):
         Predictor(crop_model, device="cpu", refine="contour", pipeline="full")
+
+
+def test_refine_joint_moves_the_rotation_and_scores_pnps_pose_beside_it(crop_model, duck_root) -> None:
+    from pvbench.benchmark.evaluate import evaluate
+
+    ds = BopDataset(duck_root, "train")
+    plain, joint = Predictor(crop_model, device="cpu"), Predictor(crop_model, device="cpu", refine="joint")
+    assert (joint.label, joint.label_for("plain", refined=False)) == ("pvnet:joint", "pvnet")
+    sample, cam = ds.load(0, depth=False), ds.labels[0].camera
+    a = {p.obj_id: p for p in plain.predict(sample.rgb, cam)}
+    for p in joint.predict(sample.rgb, cam):
+        if not p.has_pose:
+            continue
+        assert np.allclose(p.R_pnp, a[p.obj_id].R) and np.allclose(p.t_pnp, a[p.obj_id].t)
+        ref = p.refinement
+        assert ref["kind"] == "joint" and {"accepted", "reason", "rotation_deg", "contour"} <= set(ref)
+        # accepted: the fit's rotation; refused: PnP's, with the contour fit's translation when that one held
+        assert np.allclose(p.R, ref["R"])
+        if not ref["accepted"]:
+            assert np.array_equal(p.R, p.R_pnp)
+        assert np.allclose(p.t, ref["t"])
+        d = p.as_dict()
+        assert len(d["R_pnp"]) == 3 and d["refinement"]["kind"] == "joint"
+    rows = evaluate(ds, DUCK, "lm", [("pvnet", "m", joint)], oracle=False, count=3, progress=False)
+    by = {}
+    for r in rows:
+        by.setdefault(r["method"], []).append(r)
+    assert set(by) == {"pvnet", "pvnet:joint"} and len(by["pvnet"]) == len(by["pvnet:joint"]) == 3
+    assert all(r["refinement"].startswith("joint") for r in by["pvnet:joint"] if r["pose_found"])
+    ref_rows = {(r["scene_id"], r["im_id"], r["gt_id"]): r for r in by["pvnet"]}
+    for r in by["pvnet:joint"]:  # PnP's own row holds PnP's rotation, not the fit's
+        if r["pose_found"] and r["refinement"] == "joint":
+            assert r["R_est"] != ref_rows[(r["scene_id"], r["im_id"], r["gt_id"])]["R_est"]
 
 
 @pytest.mark.parametrize("command", ["evaluate", "predict"])

@@ -1,4 +1,4 @@
-"""Training: the tiny profile learns, determinism, resume, checkpoints, the vc-head strategy, bad input."""
+"""Training: the tiny profile learns, determinism, resume, checkpoints, the vc-head and frozen-encoder strategies, bad input."""
 
 from __future__ import annotations
 
@@ -271,6 +271,26 @@ def test_vc_head_strategy_needs_a_fitting_init(pvnet_run: Path, data: Path, tmp_
     with pytest.raises(PvbenchError, match="width"):
         train(_opts(data, tmp_path / "c", variant="pvnet-vc", strategy="vc-head",
                     init_from=pvnet_run / CHECKPOINT_FILE, overrides={"width": 0.5}))
+
+
+def test_frozen_encoder_strategy_trains_all_but_the_encoder(pvnet_run: Path, data: Path, tmp_path: Path) -> None:
+    src = _state(pvnet_run)
+    out = tmp_path / "frozen"
+    train(_opts(data, out, strategy="frozen-encoder", init_from=pvnet_run / CHECKPOINT_FILE, overrides={"steps": 4}))
+    got = _state(out)
+    encoder = [k for k in got if k.startswith("encoder.")]
+    rest = [k for k in got if not k.startswith("encoder.") and got[k].is_floating_point()]
+    assert len(encoder) > 50 and len(rest) > 10
+    assert all(torch.equal(got[k], src[k]) for k in encoder)  # weights and BN statistics, bit for bit
+    assert not torch.equal(got["head.weight"], src["head.weight"])
+    assert sum(not torch.equal(got[k], src[k]) for k in rest if k.startswith("decoder.")) > 5
+    assert load_checkpoint(out).meta.train_config["strategy"] == "frozen-encoder"
+
+
+def test_frozen_encoder_strategy_refuses_a_random_encoder(data: Path, tmp_path: Path) -> None:
+    with pytest.raises(PvbenchError, match="'frozen-encoder' keeps the encoder .* --encoder"):
+        train(_opts(data, tmp_path / "r", strategy="frozen-encoder"))
+    assert not (tmp_path / "r").exists()
 
 
 def test_backbone_weights_initialise_the_encoder(data: Path, tmp_path: Path) -> None:
