@@ -102,26 +102,47 @@ def _oracle_estimate(sample, gt_id: int, kp3d: np.ndarray, T_gt: np.ndarray, K: 
     return _Estimate(pose.R, pose.t, pose.ok, pose.reason, kps, sample.masks_visib[gt_id], timing)
 
 
-def _network_estimate(p, width: int, height: int, refined: bool = True) -> _Estimate:
-    """A network's estimate; ``refined`` False: its pose before the refinement (PnP's, no refinement time)."""
+#: the refinement stages scored for a predictor of each ``refine``, its own first
+REFINE_STAGES = {"none": ("none",), "contour": ("contour", "none"), "joint": ("joint", "contour", "none")}
+
+
+def _network_estimate(p, width: int, height: int, stage: str) -> _Estimate:
+    """A network's estimate at refinement ``stage``: the prediction's own pose; ``"none"``, PnP's (no
+    refinement time); ``"contour"`` under a ``joint`` refinement, its first stage (PnP's rotation, the contour
+    fit's translation and time)."""
     mask = cv2.resize(p.mask.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST) > 0
-    if refined or p.refinement is None:
+    ref = p.refinement
+    if ref is None or stage == ref.get("kind", "contour"):
         return _Estimate(p.R, p.t, p.ok, p.reason, p.keypoints, mask, p.timings_ms)
     R = p.R_pnp if p.R_pnp is not None else p.R
-    return _Estimate(R, p.t_pnp, p.ok, p.reason, p.keypoints, mask, {**p.timings_ms, "refine": 0.0})
+    if stage == "none":
+        return _Estimate(R, p.t_pnp, p.ok, p.reason, p.keypoints, mask, {**p.timings_ms, "refine": 0.0})
+    return _Estimate(R, np.asarray(ref["first"]["t"], np.float64), p.ok, p.reason, p.keypoints, mask,
+                     {**p.timings_ms, "refine": _refine_ms(p, stage)})
 
 
-def _refinement_note(p, refined: bool) -> str:
-    """The ``refinement`` column of a network's row: empty; ``contour`` or ``contour: kept PnP (why)``; ``joint``,
-    ``joint: kept the contour fit (why)`` or ``joint: kept PnP (why)``."""
-    if not refined or p is None or p.refinement is None:
+def _refine_ms(p, stage: str) -> float:
+    """The refinement time of a prediction's pose at ``stage`` (as :func:`_network_estimate` charges it)."""
+    ref = p.refinement
+    if ref is None or stage == "none":
+        return 0.0
+    return p.timings_ms.get("refine", 0.0) if stage == ref.get("kind", "contour") else ref["first_ms"]
+
+
+def _refinement_note(p, stage: str) -> str:
+    """The ``refinement`` column of a network's row: empty (``stage`` none); ``contour`` or ``contour: kept PnP
+    (why)``; ``joint``, ``joint: kept the contour fit (why)`` or ``joint: kept PnP (why)``."""
+    if stage == "none" or p is None or p.refinement is None:
         return ""
-    kind = p.refinement.get("kind", "contour")
-    if p.refinement["accepted"]:
+    ref = p.refinement
+    kind = ref.get("kind", "contour")
+    if stage != kind:  # the joint fit's first stage, the contour fit at PnP's rotation
+        ref, kind = ref["first"], stage
+    if ref["accepted"]:
         return kind
-    if kind == "joint" and p.refinement["contour"]["accepted"]:
-        return f"joint: kept the contour fit ({p.refinement['reason']})"
-    return f"{kind}: kept PnP ({p.refinement['reason']})"
+    if kind == "joint" and ref["first"]["accepted"]:
+        return f"joint: kept the contour fit ({ref['reason']})"
+    return f"{kind}: kept PnP ({ref['reason']})"
 
 
 def _has_pose(est: _Estimate) -> bool:
@@ -146,11 +167,11 @@ def _quality(ds: BopDataset, sample, lab, gt_id: int, est: _Estimate, pts: np.nd
     return {**s, "kp_err_px": kp_err, "mask_iou": metrics.mask_iou(est.mask, sample.masks_visib[gt_id])}
 
 
-def _labels(predictor, pixel_filter: str | None, refined: bool = True) -> dict:
+def _labels(predictor, pixel_filter: str | None, stage: str = "none") -> dict:
     """``filter``, ``method``, ``train_seed`` and ``model_notes`` of a row (``predictor`` None: the oracle)."""
     if predictor is None:
         return {"filter": "plain", "method": "oracle", "train_seed": None, "model_notes": ""}
-    return {"filter": pixel_filter, "method": predictor.label_for(pixel_filter, refined),
+    return {"filter": pixel_filter, "method": predictor.label_for(pixel_filter, stage),
             "train_seed": predictor.meta.train_config.get("seed"),
             "model_notes": "; ".join(predictor.meta.extra.get("deviations") or [])}
 
@@ -180,9 +201,9 @@ class _Run:
 
 
 def _image_rows(run: _Run, sample, lab, variant: str, model_name: str, predictor, fname: str | None,
-                preds: dict, wall_s: float, load_ms: float, refined: bool = True) -> list[dict]:
+                preds: dict, wall_s: float, load_ms: float, stage: str = "none") -> list[dict]:
     """The rows of one method (a model voted with filter ``fname``, or the oracle) on the targets of one image
-    (``refined`` False: a refining model's poses before the refinement, an ablation row)."""
+    (``stage``: the refinement whose poses are scored; another than the predictor's own is an ablation row)."""
     ds, obj_id, protocol, pts, kp3d, mesh = run.ds, run.obj_id, run.protocol, run.pts, run.kp3d, run.mesh
     seed, reference, results_dir, overlays, saved = run.seed, run.reference, run.results_dir, run.overlays, run.saved
     info = ds.models.info(obj_id)
@@ -197,7 +218,7 @@ def _image_rows(run: _Run, sample, lab, variant: str, model_name: str, predictor
             wall_s += time.perf_counter() - t_metric
             t_metric = time.perf_counter()
         else:
-            est = _network_estimate(preds[obj_id], lab.camera.width, lab.camera.height, refined)
+            est = _network_estimate(preds[obj_id], lab.camera.width, lab.camera.height, stage)
         quality = _quality(ds, sample, lab, gt_id, est, pts, len(kp3d) - 1)
         metric_ms = 1000 * (time.perf_counter() - t_metric)
         image_rows.append({
@@ -211,12 +232,12 @@ def _image_rows(run: _Run, sample, lab, variant: str, model_name: str, predictor
             "reference": reference or "",
             "R_est": format_vector(est.R if _has_pose(est) else None),
             "t_est_m": format_vector(est.t if _has_pose(est) else None),
-            **_labels(predictor, fname, refined),
-            "refinement": _refinement_note(preds.get(obj_id) if predictor is not None else None, refined),
+            **_labels(predictor, fname, stage),
+            "refinement": _refinement_note(preds.get(obj_id) if predictor is not None else None, stage),
         })
         key = (variant, model_name)
         # another filter, or the poses before the refinement: the same network
-        ablation = predictor is not None and (fname != predictor.filter.name or not refined)
+        ablation = predictor is not None and (fname != predictor.filter.name or stage != predictor.refine)
         if results_dir is not None and not ablation and saved.get(key, 0) < overlays:
             name = f"{info.name}_{lab.scene_id:06d}_{lab.im_id:06d}_{gt_id}.png"
             folder = overlays_dir(results_dir, protocol, variant, model_name)
@@ -270,18 +291,20 @@ def evaluate(
         for variant, model_name, predictor in methods:
             # one network run per image; each of the predictor's filters votes on its outputs
             runs = predictor.predict_all(sample.rgb, lab.camera) if predictor is not None else {None: []}
-            # a refining model is also scored with PnP's poses (the ablation row without the refinement)
-            stages = (True, False) if getattr(predictor, "refine", "none") != "none" else (True,)
+            # a refining model is also scored with PnP's poses (the ablation row without the refinement), and a
+            # jointly refined one with its first stage, the contour fit at PnP's rotation
+            stages = REFINE_STAGES[getattr(predictor, "refine", "none")]
             for fname, predictions in runs.items():
                 preds = {p.obj_id: p for p in predictions}
-                for refined in stages:
+                for stage in stages:
                     # a filter's time: the shared preparation and network, then its own voting, PnP (and refinement)
-                    wall_s = sum(p.timings_ms["voting"] + p.timings_ms["pnp"] + refined * p.timings_ms.get("refine", 0.0)
+                    wall_s = sum(p.timings_ms["voting"] + p.timings_ms["pnp"]
+                                 + _refine_ms(p, stage)
                                  for p in predictions) / 1000
                     if predictions:
                         wall_s += (predictions[0].timings_ms["prepare"] + predictions[0].timings_ms["network"]) / 1000
                     rows.extend(_image_rows(run, sample, lab, variant, model_name, predictor, fname, preds, wall_s,
-                                            load_ms / len(methods), refined))
+                                            load_ms / len(methods), stage))
             if bar:
                 bar.update(1)
     if bar:

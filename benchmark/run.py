@@ -256,8 +256,11 @@ def evaluate_protocols(
         refine: ``"contour"``: each two-stage model's translation refined by
             its mask's outline (:mod:`pvbench.pvnet.contour`), rows labelled
             ``:contour``, and the same poses before the refinement scored too
-            (the rows without the suffix); a model without the two-stage
-            pipeline is refused.
+            (the rows without the suffix); ``"joint"``: rotation and
+            translation fitted to the keypoints and the outline together
+            (:mod:`pvbench.pvnet.joint`), rows ``:joint``, with its first
+            stage (``:contour``) and PnP's poses scored beside it. A model
+            without the two-stage pipeline is refused.
         executor, ray_address: ``"ray"`` scores each model and the oracle on
             each protocol and object as one Ray task (on the cluster at
             ``ray_address``, or a local instance with ``workers`` CPUs); the

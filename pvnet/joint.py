@@ -34,6 +34,7 @@ PnP's pose, when that one was refused too), and :class:`JointFit` says why.
 
 from __future__ import annotations
 
+import time
 from dataclasses import asdict, dataclass
 
 import cv2
@@ -62,7 +63,7 @@ class JointConfig:
         max_rotation_deg: a fit that turns the object further than this from PnP's rotation is refused.
     """
 
-    contour_weight: float = 1.0
+    contour_weight: float = 64.0
     rounds: int = 2
     band: float = 0.5
     samples: int = 8000
@@ -89,7 +90,10 @@ class JointFit:
         reason: why it was not accepted.
         rotation_deg: how far the joint fit turned PnP's rotation.
         points: outline surface points of the last round.
-        contour: the final translation fit (:meth:`ContourFit.as_dict`).
+        contour: the final translation fit (:meth:`ContourFit.as_dict`; the first one's where none ran).
+        first: the contour fit at PnP's rotation (:meth:`ContourFit.as_dict`), the first stage, which
+            ``pvbench evaluate`` also scores (``:contour``).
+        first_ms: its time.
     """
 
     R: np.ndarray
@@ -99,6 +103,8 @@ class JointFit:
     rotation_deg: float
     points: int
     contour: dict
+    first: dict
+    first_ms: float
 
     def as_dict(self) -> dict:
         out = asdict(self)
@@ -150,10 +156,13 @@ def fit_pose(R: np.ndarray, t: np.ndarray, K: np.ndarray, image_to_view: np.ndar
         surface: :func:`surface_points` of the mesh (computed when None).
     """
     R = np.asarray(R, np.float64)
+    start = time.perf_counter()
     first = fit_translation(R, t, K, image_to_view, logit, vertices, faces, contour)
+    first_ms = 1000 * (time.perf_counter() - start)
 
     def keep(reason: str, rotation=0.0, points=0) -> JointFit:
-        return JointFit(R.copy(), first.t.copy(), False, reason, float(rotation), points, first.as_dict())
+        return JointFit(R.copy(), first.t.copy(), False, reason, float(rotation), points, first.as_dict(),
+                        first.as_dict(), first_ms)
 
     f = contour.supersample
     edges = mask_edges(logit, f) if np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and t[2] > 0 else None
@@ -201,11 +210,11 @@ def fit_pose(R: np.ndarray, t: np.ndarray, K: np.ndarray, image_to_view: np.ndar
         qn = np.rint(q[near]).astype(np.int64)
         n_y = sil_normal[lab[qn[:, 1], qn[:, 0]]]  # the outline's normal where each point projects
         w_c = np.sqrt(config.contour_weight / len(Y))
-        R0, t0 = cur_R.copy(), cur_t.copy()
+        R_round, t_round = cur_R.copy(), cur_t.copy()
 
         def residuals(x):
-            Rx = _rodrigues(x[:3]) @ R0
-            tx = t0 + x[3:]
+            Rx = _rodrigues(x[:3]) @ R_round
+            tx = t_round + x[3:]
             e = (W @ (_proj(K, X @ Rx.T + tx) - mu)[:, :, None])[:, :, 0].reshape(-1) * w_kp
             Q = _proj(Kf, Y @ Rx.T + tx)
             d = _bilinear(edges.dist, Q[:, 0], Q[:, 1])
@@ -218,8 +227,8 @@ def fit_pose(R: np.ndarray, t: np.ndarray, K: np.ndarray, image_to_view: np.ndar
         scale = np.array([1e-2, 1e-2, 1e-2, 1e-3, 1e-3, 1e-3 * max(cur_t[2], 0.1)])
         res = least_squares(residuals, np.zeros(6), method="trf", x_scale=scale, diff_step=1e-4,
                             xtol=1e-8, ftol=1e-8, max_nfev=200)
-        cur_R = _rodrigues(res.x[:3]) @ R0
-        cur_t = t0 + res.x[3:]
+        cur_R = _rodrigues(res.x[:3]) @ R_round
+        cur_t = t_round + res.x[3:]
         n_pts = len(Y)
     U, _, Vt = np.linalg.svd(cur_R)
     cur_R = U @ Vt
@@ -229,4 +238,4 @@ def fit_pose(R: np.ndarray, t: np.ndarray, K: np.ndarray, image_to_view: np.ndar
     final: ContourFit = fit_translation(cur_R, cur_t, K, image_to_view, logit, vertices, faces, contour)
     if not final.accepted:
         return keep(f"the contour fit at the new rotation was refused ({final.reason})", turned, n_pts)
-    return JointFit(cur_R, final.t.copy(), True, "", turned, n_pts, final.as_dict())
+    return JointFit(cur_R, final.t.copy(), True, "", turned, n_pts, final.as_dict(), first.as_dict(), first_ms)

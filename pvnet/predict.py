@@ -292,9 +292,11 @@ class Predictor:
         """The method label of this predictor in results and tables (:func:`method_label`)."""
         return self.label_for(self.filter.name)
 
-    def label_for(self, pixel_filter: str, refined: bool = True) -> str:
-        """The method label of this model voted with ``pixel_filter`` (``refined`` False: its poses before the
-        refinement, PnP's own)."""
+    def label_for(self, pixel_filter: str, stage: str | None = None) -> str:
+        """The method label of this model voted with ``pixel_filter``, for the poses of refinement ``stage``
+        (None: the predictor's own ``refine``; ``"none"``: PnP's poses; ``"contour"`` under ``joint``: the
+        joint fit's first stage)."""
+        stage = self.refine if stage is None else stage
         label = method_label(self.meta.variant, str(self.meta.train_config.get("strategy", "full")), pixel_filter)
         own = "two-stage" if self.meta.train_config.get("object_crop") else "full"
         label = label if self.pipeline == own else f"{label}:{self.pipeline}"
@@ -302,8 +304,8 @@ class Predictor:
             label += f":first{self.first_input.input_scale:g}"
         if self.pipeline == "two-stage" and self.first_pass_mask != "all":
             label += f":first-{self.first_pass_mask}"
-        if self.refine != "none" and refined:
-            label += f":{self.refine}"
+        if stage != "none":
+            label += f":{stage}"
         if self.runtime == "onnx":
             label += ":onnx-int8" if self.model.metadata.get("int8") else ":onnx"
         elif self.precision == "bf16":

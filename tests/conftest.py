@@ -30,6 +30,16 @@ def models():
     return open_models()
 
 
+@pytest.fixture(scope="module")
+def duck(models):
+    """The duck's mesh as ``(vertices (N, 3) float64, faces (F, 3), diameter)``, metres."""
+    import numpy as np
+
+    obj_id = models.id_of("duck")
+    mesh = models.mesh(obj_id)
+    return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces), models.info(obj_id).diameter
+
+
 #: The longest test files (their set-ups and tests together, measured on 2 cores), run first: under
 #: pytest-xdist (`--dist loadfile`) a file runs on one worker, and a long file left for last keeps one
 #: worker busy while the other has nothing to do. A scheduling hint only: the order changes no result.

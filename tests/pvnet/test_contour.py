@@ -6,7 +6,6 @@ import cv2
 import numpy as np
 import pytest
 
-from pvbench.dataset.models import open_models
 from pvbench.errors import PvbenchError
 from pvbench.geometry.raster import rasterize_silhouette
 from pvbench.geometry.rotations import axis_angle_to_matrix
@@ -15,14 +14,6 @@ from pvbench.pvnet.crops import CropSpec, crop_affine, projected_diameter
 
 K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
 CROP = CropSpec(96, 0.6)
-
-
-@pytest.fixture(scope="module")
-def duck():
-    models = open_models()
-    obj_id = models.id_of("duck")
-    mesh = models.mesh(obj_id)
-    return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces), models.info(obj_id).diameter
 
 
 def _scene(duck, t_true, fine: int = 8):

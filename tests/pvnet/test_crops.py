@@ -473,7 +473,7 @@ def test_refine_contour_scores_both_poses_from_one_network_run(crop_model, duck_
 
     ds = BopDataset(duck_root, "train")
     plain, refined = Predictor(crop_model, device="cpu"), Predictor(crop_model, device="cpu", refine="contour")
-    assert (plain.label, refined.label, refined.label_for("plain", refined=False)) == ("pvnet", "pvnet:contour", "pvnet")
+    assert (plain.label, refined.label, refined.label_for("plain", "none")) == ("pvnet", "pvnet:contour", "pvnet")
     sample, cam = ds.load(0, depth=False), ds.labels[0].camera
     a = {p.obj_id: p for p in plain.predict(sample.rgb, cam)}
     b = {p.obj_id: p for p in refined.predict(sample.rgb, cam)}
@@ -506,7 +506,8 @@ def test_refine_joint_moves_the_rotation_and_scores_pnps_pose_beside_it(crop_mod
 
     ds = BopDataset(duck_root, "train")
     plain, joint = Predictor(crop_model, device="cpu"), Predictor(crop_model, device="cpu", refine="joint")
-    assert (joint.label, joint.label_for("plain", refined=False)) == ("pvnet:joint", "pvnet")
+    assert (joint.label, joint.label_for("plain", "none"), joint.label_for("plain", "contour")) == \
+        ("pvnet:joint", "pvnet", "pvnet:contour")
     sample, cam = ds.load(0, depth=False), ds.labels[0].camera
     a = {p.obj_id: p for p in plain.predict(sample.rgb, cam)}
     for p in joint.predict(sample.rgb, cam):
@@ -514,7 +515,7 @@ def test_refine_joint_moves_the_rotation_and_scores_pnps_pose_beside_it(crop_mod
             continue
         assert np.allclose(p.R_pnp, a[p.obj_id].R) and np.allclose(p.t_pnp, a[p.obj_id].t)
         ref = p.refinement
-        assert ref["kind"] == "joint" and {"accepted", "reason", "rotation_deg", "contour"} <= set(ref)
+        assert ref["kind"] == "joint" and {"accepted", "reason", "rotation_deg", "contour", "first", "first_ms"} <= set(ref)
         # accepted: the fit's rotation; refused: PnP's, with the contour fit's translation when that one held
         assert np.allclose(p.R, ref["R"])
         if not ref["accepted"]:
@@ -526,12 +527,16 @@ def test_refine_joint_moves_the_rotation_and_scores_pnps_pose_beside_it(crop_mod
     by = {}
     for r in rows:
         by.setdefault(r["method"], []).append(r)
-    assert set(by) == {"pvnet", "pvnet:joint"} and len(by["pvnet"]) == len(by["pvnet:joint"]) == 3
+    # one network run, three rows per target: the joint fit, its first stage (the contour fit) and PnP's pose
+    assert set(by) == {"pvnet", "pvnet:contour", "pvnet:joint"} and all(len(v) == 3 for v in by.values())
     assert all(r["refinement"].startswith("joint") for r in by["pvnet:joint"] if r["pose_found"])
-    ref_rows = {(r["scene_id"], r["im_id"], r["gt_id"]): r for r in by["pvnet"]}
-    for r in by["pvnet:joint"]:  # PnP's own row holds PnP's rotation, not the fit's
-        if r["pose_found"] and r["refinement"] == "joint":
-            assert r["R_est"] != ref_rows[(r["scene_id"], r["im_id"], r["gt_id"])]["R_est"]
+    assert all(r["refinement"].startswith("contour") for r in by["pvnet:contour"] if r["pose_found"])
+    assert all(r["refinement"] == "" for r in by["pvnet"])
+    for r0, r1, r2 in zip(by["pvnet"], by["pvnet:contour"], by["pvnet:joint"]):
+        assert r0["R_est"] == r1["R_est"]  # the contour fit keeps PnP's rotation
+        assert r0["pnp_ms"] <= r1["pnp_ms"] <= r2["pnp_ms"]
+        if r2["refinement"] == "joint":  # an accepted joint fit turned it
+            assert r2["R_est"] != r0["R_est"]
 
 
 @pytest.mark.parametrize("command", ["evaluate", "predict"])

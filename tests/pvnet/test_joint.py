@@ -9,7 +9,7 @@ from pvbench.errors import PvbenchError
 from pvbench.geometry.rotations import axis_angle_to_matrix
 from pvbench.pvnet.joint import JointConfig, fit_pose, surface_points
 
-from test_contour import K, _scene, duck  # noqa: F401  (the duck fixture and its synthetic crop)
+from test_contour import K, _scene  # the synthetic crop of the duck (the ``duck`` fixture: tests/conftest.py)
 
 
 def _angle(Ra, Rb) -> float:
@@ -17,10 +17,7 @@ def _angle(Ra, Rb) -> float:
 
 
 @pytest.fixture(scope="module")
-def keypoints():
-    from pvbench.dataset.models import open_models
-
-    models = open_models()
+def keypoints(models):
     return models.keypoints(models.id_of("duck"), 8)
 
 
