@@ -202,7 +202,7 @@ def _supersampled_intrinsics(K_view: np.ndarray, f: int) -> np.ndarray:
 
 def fit_translation(R: np.ndarray, t: np.ndarray, K: np.ndarray, image_to_view: np.ndarray,
                     logit: torch.Tensor | np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                    config: ContourConfig = ContourConfig()) -> ContourFit:
+                    config: ContourConfig = ContourConfig(), edges: MaskEdges | None = None) -> ContourFit:
     """PnP's translation refined by the predicted mask's outline (module docstring).
 
     Args:
@@ -213,6 +213,7 @@ def fit_translation(R: np.ndarray, t: np.ndarray, K: np.ndarray, image_to_view: 
         logit: ``(h, w)`` foreground-minus-background logit of the view
             (> 0: the object).
         vertices, faces: the object's mesh (metres).
+        edges: :func:`mask_edges` of ``logit`` at ``config.supersample``, when the caller has them already.
     """
     t = np.asarray(t, np.float64)
     f = config.supersample
@@ -222,7 +223,7 @@ def fit_translation(R: np.ndarray, t: np.ndarray, K: np.ndarray, image_to_view: 
 
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and t[2] > 0):
         return keep("no finite pose in front of the camera")
-    edges = mask_edges(logit, f)
+    edges = edges if edges is not None else mask_edges(logit, f)
     if edges is None:
         return keep("the predicted mask has no outline in the view")
     h, w = edges.view_hw

@@ -157,16 +157,16 @@ def fit_pose(R: np.ndarray, t: np.ndarray, K: np.ndarray, image_to_view: np.ndar
     """
     R = np.asarray(R, np.float64)
     start = time.perf_counter()
-    first = fit_translation(R, t, K, image_to_view, logit, vertices, faces, contour)
+    f = contour.supersample
+    edges = mask_edges(logit, f)  # the mask's outline, shared by every fit below
+    first = fit_translation(R, t, K, image_to_view, logit, vertices, faces, contour, edges)
     first_ms = 1000 * (time.perf_counter() - start)
 
     def keep(reason: str, rotation=0.0, points=0) -> JointFit:
         return JointFit(R.copy(), first.t.copy(), False, reason, float(rotation), points, first.as_dict(),
                         first.as_dict(), first_ms)
 
-    f = contour.supersample
-    edges = mask_edges(logit, f) if np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and t[2] > 0 else None
-    if edges is None:
+    if edges is None or not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and t[2] > 0):
         return keep(f"no contour to fit ({first.reason})")
     h, w = edges.view_hw
     A = np.vstack([np.asarray(image_to_view, np.float64), [0.0, 0.0, 1.0]])
@@ -235,7 +235,7 @@ def fit_pose(R: np.ndarray, t: np.ndarray, K: np.ndarray, image_to_view: np.ndar
     turned = _angle_deg(R, cur_R)
     if turned > config.max_rotation_deg:
         return keep(f"the rotation moved {turned:.1f} deg from PnP's (at most {config.max_rotation_deg:g})", turned, n_pts)
-    final: ContourFit = fit_translation(cur_R, cur_t, K, image_to_view, logit, vertices, faces, contour)
+    final: ContourFit = fit_translation(cur_R, cur_t, K, image_to_view, logit, vertices, faces, contour, edges)
     if not final.accepted:
         return keep(f"the contour fit at the new rotation was refused ({final.reason})", turned, n_pts)
     return JointFit(cur_R, final.t.copy(), True, "", turned, n_pts, final.as_dict(), first.as_dict(), first_ms)
