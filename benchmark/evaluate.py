@@ -103,13 +103,15 @@ def _oracle_estimate(sample, gt_id: int, kp3d: np.ndarray, T_gt: np.ndarray, K: 
 
 
 #: the refinement stages scored for a predictor of each ``refine``, its own first
-REFINE_STAGES = {"none": ("none",), "contour": ("contour", "none"), "joint": ("joint", "contour", "none")}
+REFINE_STAGES = {"none": ("none",), "contour": ("contour", "none"), "joint": ("joint", "contour", "none"),
+                 "search": ("search", "joint", "contour", "none")}
 
 
 def _network_estimate(p, width: int, height: int, stage: str) -> _Estimate:
     """A network's estimate at refinement ``stage``: the prediction's own pose; ``"none"``, PnP's (no
-    refinement time); ``"contour"`` under a ``joint`` refinement, its first stage (PnP's rotation, the contour
-    fit's translation and time)."""
+    refinement time); ``"contour"`` under a ``joint`` or ``search`` refinement, the joint fit's first stage
+    (PnP's rotation, the contour fit's translation and time); ``"joint"`` under ``search``, the joint fit's
+    pose and time."""
     mask = cv2.resize(p.mask.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST) > 0
     ref = p.refinement
     if ref is None or stage == ref.get("kind", "contour"):
@@ -117,6 +119,10 @@ def _network_estimate(p, width: int, height: int, stage: str) -> _Estimate:
     R = p.R_pnp if p.R_pnp is not None else p.R
     if stage == "none":
         return _Estimate(R, p.t_pnp, p.ok, p.reason, p.keypoints, mask, {**p.timings_ms, "refine": 0.0})
+    if stage == "joint":  # under search
+        j = ref["joint"]
+        return _Estimate(np.asarray(j["R"], np.float64), np.asarray(j["t"], np.float64), p.ok, p.reason,
+                         p.keypoints, mask, {**p.timings_ms, "refine": _refine_ms(p, stage)})
     return _Estimate(R, np.asarray(ref["first"]["t"], np.float64), p.ok, p.reason, p.keypoints, mask,
                      {**p.timings_ms, "refine": _refine_ms(p, stage)})
 
@@ -126,17 +132,24 @@ def _refine_ms(p, stage: str) -> float:
     ref = p.refinement
     if ref is None or stage == "none":
         return 0.0
-    return p.timings_ms.get("refine", 0.0) if stage == ref.get("kind", "contour") else ref["first_ms"]
+    if stage == ref.get("kind", "contour"):
+        return p.timings_ms.get("refine", 0.0)
+    return ref["joint_ms"] if stage == "joint" else ref["first_ms"]
 
 
 def _refinement_note(p, stage: str) -> str:
     """The ``refinement`` column of a network's row: empty (``stage`` none); ``contour`` or ``contour: kept PnP
-    (why)``; ``joint``, ``joint: kept the contour fit (why)`` or ``joint: kept PnP (why)``."""
+    (why)``; ``joint``, ``joint: kept the contour fit (why)`` or ``joint: kept PnP (why)``; ``search`` or
+    ``search: kept the joint fit (why)``."""
     if stage == "none" or p is None or p.refinement is None:
         return ""
     ref = p.refinement
     kind = ref.get("kind", "contour")
-    if stage != kind:  # the joint fit's first stage, the contour fit at PnP's rotation
+    if kind == "search" and stage == "search":
+        return "search" if ref["accepted"] else f"search: kept the joint fit ({ref['reason']})"
+    if kind == "search" and stage == "joint":
+        ref, kind = ref["joint"], "joint"
+    elif stage != kind:  # the joint fit's first stage, the contour fit at PnP's rotation
         ref, kind = ref["first"], stage
     if ref["accepted"]:
         return kind

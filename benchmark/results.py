@@ -32,7 +32,8 @@ Format 5 added :data:`FORMAT_5_COLUMNS`: the pose refinement after PnP
 (``refinement``: empty for PnP's own pose; ``contour``, the translation fitted
 to the mask's outline; ``contour: kept PnP (why)`` where the fit was refused;
 ``joint``, rotation and translation fitted to the keypoints and the outline,
-or ``joint: kept the contour fit (why)`` / ``joint: kept PnP (why)``).
+or ``joint: kept the contour fit (why)`` / ``joint: kept PnP (why)``; ``search``,
+a pose of the rotation search after the joint fit, or ``search: kept the joint fit (why)``).
 Older rows read with it empty (their poses are PnP's).
 """
 
@@ -97,7 +98,8 @@ COLUMNS: dict[str, str] = {
     "addss_true_t_m": "the scored error (ADD(-S), m) of the estimated rotation at the true translation",
     "addss_true_r_m": "the scored error (ADD(-S), m) of the estimated translation with the true rotation",
     "refinement": "the pose refinement after PnP: empty (none); 'contour', or 'contour: kept PnP (why)' where the fit was "
-                  "refused; 'joint', or 'joint: kept the contour fit (why)' / 'joint: kept PnP (why)'",
+                  "refused; 'joint', or 'joint: kept the contour fit (why)' / 'joint: kept PnP (why)'; 'search', or "
+                  "'search: kept the joint fit (why)'",
 }
 
 #: The columns format 1 lacks.

@@ -259,8 +259,11 @@ def evaluate_protocols(
             (the rows without the suffix); ``"joint"``: rotation and
             translation fitted to the keypoints and the outline together
             (:mod:`pvbench.pvnet.joint`), rows ``:joint``, with its first
-            stage (``:contour``) and PnP's poses scored beside it. A model
-            without the two-stage pipeline is refused.
+            stage (``:contour``) and PnP's poses scored beside it;
+            ``"search"``: the joint fit, then a wider rotation search scored
+            by the predicted mask (:mod:`pvbench.pvnet.search`), rows
+            ``:search``, with ``:joint``, ``:contour`` and PnP's rows beside
+            it. A model without the two-stage pipeline is refused.
         executor, ray_address: ``"ray"`` scores each model and the oracle on
             each protocol and object as one Ray task (on the cluster at
             ``ray_address``, or a local instance with ``workers`` CPUs); the

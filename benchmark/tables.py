@@ -239,6 +239,12 @@ def method_notes(sub: pd.DataFrame, methods: list[str]) -> list[str]:
                 out.append(f"{m}: rotation and translation fitted to the voted keypoints and the outline of the "
                            f"predicted mask together (the joint fit, kept for {kept:.0f}% of the targets with a pose; "
                            f"the contour fit at PnP's rotation for {fallback:.0f}%, PnP's pose for the others).")
+            search = refined[refined.str.startswith("search")]
+            if len(search):
+                kept = 100 * float((search == "search").mean())
+                out.append(f"{m}: the joint fit, then joint fits from other rotations, the pose kept whose silhouette "
+                           f"agrees best with the predicted mask (a searched pose for {kept:.0f}% of the targets "
+                           f"with a pose; the joint fit's own for the others).")
     return out
 
 

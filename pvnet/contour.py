@@ -55,9 +55,10 @@ from pvbench.geometry.raster import rasterize_silhouette
 
 __all__ = ["REFINEMENTS", "ContourConfig", "ContourFit", "MaskEdges", "fit_translation", "mask_edges"]
 
-#: pose refinements after PnP: ``none`` (PnP's pose), ``contour`` (this module) or ``joint``
-#: (:mod:`pvbench.pvnet.joint`: rotation and translation from the keypoints and the outline)
-REFINEMENTS = ("none", "contour", "joint")
+#: pose refinements after PnP: ``none`` (PnP's pose), ``contour`` (this module), ``joint``
+#: (:mod:`pvbench.pvnet.joint`: rotation and translation from the keypoints and the outline) or ``search``
+#: (:mod:`pvbench.pvnet.search`: the joint fit, then a wider rotation search scored by the predicted mask)
+REFINEMENTS = ("none", "contour", "joint", "search")
 
 
 @dataclass(frozen=True)

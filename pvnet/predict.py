@@ -30,6 +30,7 @@ from pvbench.geometry.camera import Camera
 from .checkpoint import CheckpointMeta, load_model
 from .contour import REFINEMENTS, ContourConfig, fit_translation
 from .joint import JointConfig, fit_pose, surface_points
+from .search import SearchConfig, search_pose
 from .crops import CropSpec, apply_affine, crop_affine, invert_affine, projected_diameter, warp_image, warp_labels
 from .data import normalize_image, prepare_input
 from .pnp import PnPConfig, solve_pnp
@@ -172,7 +173,10 @@ class Predictor:
             rotation staying PnP's; ``"joint"``: rotation and translation
             fitted to the voted keypoints and that outline together, then
             the contour fit again (:mod:`pvbench.pvnet.joint`, settings
-            ``joint``). PnP's pose is kept in ``Prediction.R_pnp`` / ``t_pnp``.
+            ``joint``); ``"search"``: the joint fit, then joint fits from
+            other rotations, the pose kept whose silhouette agrees best with
+            the predicted mask (:mod:`pvbench.pvnet.search`, settings
+            ``search``). PnP's pose is kept in ``Prediction.R_pnp`` / ``t_pnp``.
 
     Two stages (:mod:`pvbench.pvnet.crops`): the first pass runs on the whole
     image at the model's input scale and votes with the main filter; each
@@ -190,7 +194,8 @@ class Predictor:
                  also_filters: tuple[str, ...] = (), pipeline: str = "auto", second_passes: int = 2,
                  runtime: str = "torch", threads: int | None = None, precision: str = "fp32",
                  first_pass_scale: float | None = None, first_pass_mask: str = "all", refine: str = "none",
-                 contour: ContourConfig = ContourConfig(), joint: JointConfig = JointConfig()):
+                 contour: ContourConfig = ContourConfig(), joint: JointConfig = JointConfig(),
+                 search: SearchConfig = SearchConfig()):
         from .export import is_onnx_file
 
         if runtime not in RUNTIMES:
@@ -248,7 +253,7 @@ class Predictor:
         if refine != "none" and self.crop is None:
             raise PvbenchError(f"{checkpoint}: refine '{refine}' fits the outline of a second-pass crop's mask; it needs "
                                f"the two-stage pipeline of a model trained on object-centric crops (--object-crop)")
-        self.refine, self.contour, self.joint = refine, contour, joint
+        self.refine, self.contour, self.joint, self.search = refine, contour, joint, search
         self._surfaces: dict[int, np.ndarray] = {}
         #: the whole-image pass's input (the model's own scale unless ``first_pass_scale`` is given)
         self.first_input = self.meta.input
@@ -280,7 +285,7 @@ class Predictor:
                     mesh = self.models.mesh(ref.id)
                 except PvbenchError as exc:
                     raise PvbenchError(f"{checkpoint}: refine '{self.refine}' needs the mesh of {ref.name}: {exc}") from None
-                if self.refine == "joint":
+                if self.refine in ("joint", "search"):
                     self._surfaces[ref.id] = surface_points(mesh.vertices, mesh.faces, joint.samples)
 
     @property
@@ -482,10 +487,14 @@ class Predictor:
                 mesh = self.models.mesh(ref.id)
                 seg = view.outputs["seg"].detach().float().cpu()
                 to_view = invert_affine(view.crop_to_image)
-                if self.refine == "joint":
+                if self.refine in ("joint", "search"):
                     fit = fit_pose(pose.R, pose.t, camera.K, to_view, seg[1] - seg[0], mesh.vertices, mesh.faces,
                                    self.keypoints_3d[ref.id], kps, cov, self.contour, self.joint,
                                    self._surfaces[ref.id], self.pnp)
+                    if self.refine == "search":
+                        fit = search_pose(fit, 1000 * (time.perf_counter() - ta), camera.K, to_view, seg[1] - seg[0],
+                                          mesh.vertices, mesh.faces, self.keypoints_3d[ref.id], kps, cov,
+                                          self.contour, self.joint, self._surfaces[ref.id], self.pnp, self.search)
                     R_fit = fit.R
                 else:
                     fit = fit_translation(pose.R, pose.t, camera.K, to_view, seg[1] - seg[0],

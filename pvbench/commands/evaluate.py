@@ -64,11 +64,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default), the mask's largest region, its most consistently voting region, or the "
                              "crop that votes most consistently of its 4 largest regions' (rows labelled "
                              "':first-MODE')")
-    parser.add_argument("--refine", default="none", choices=("none", "contour", "joint"),
+    parser.add_argument("--refine", default="none", choices=("none", "contour", "joint", "search"),
                         help="contour: two-stage models' translations fitted to the outline of their predicted "
                              "mask after PnP; joint: rotation and translation fitted to the voted keypoints and "
-                             "that outline together (rows labelled ':contour' / ':joint'; PnP's own poses are "
-                             "scored too, as the rows without it); default none")
+                             "that outline together; search: the joint fit, then joint fits from other rotations, "
+                             "the pose kept whose silhouette agrees best with the predicted mask (rows labelled "
+                             "':contour' / ':joint' / ':search', each refinement's earlier stages scored too; PnP's "
+                             "own poses are the rows without a suffix); default none")
     parser.add_argument("--filter", dest="pixel_filter", metavar="FILTER",
                         help="vote every model with this pixel filter (plain, pvnet-vc, cos-pvnet) instead of "
                              "its variant's own; rows labelled variant/FILTER")

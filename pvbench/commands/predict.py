@@ -35,11 +35,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--first-pass-mask", default="all", choices=("all", "largest", "voted", "verified"),
                         help="two-stage models: which object pixels of the whole-image pass place the crop "
                              "(pvbench evaluate --help)")
-    parser.add_argument("--refine", default="none", choices=("none", "contour", "joint"),
+    parser.add_argument("--refine", default="none", choices=("none", "contour", "joint", "search"),
                         help="contour: a two-stage model's translation fitted to the outline of its predicted mask "
                              "after PnP; joint: rotation and translation fitted to the voted keypoints and that "
-                             "outline together (the JSON keeps PnP's pose as R_pnp / t_pnp_m, and what the fit did "
-                             "as refinement)")
+                             "outline together; search: the joint fit, then joint fits from other rotations, the "
+                             "pose kept whose silhouette agrees best with the predicted mask (the JSON keeps PnP's "
+                             "pose as R_pnp / t_pnp_m, and what the fit did as refinement)")
 
 
 def _dataset_context(image: Path):

@@ -548,3 +548,31 @@ def test_cli_refine_choices_are_the_predictors(command: str) -> None:
     sub = next(a for a in parser._actions if a.dest == "command").choices[command]
     option = next(a for a in sub._actions if "--refine" in a.option_strings)
     assert tuple(option.choices) == REFINEMENTS and option.default == REFINEMENTS[0] == "none"
+
+
+def test_refine_search_scores_the_joint_fit_and_its_stages_beside_it(crop_model, duck_root) -> None:
+    from pvbench.benchmark.evaluate import evaluate
+
+    ds = BopDataset(duck_root, "train")
+    search = Predictor(crop_model, device="cpu", refine="search")
+    assert (search.label, search.label_for("plain", "joint")) == ("pvnet:search", "pvnet:joint")
+    sample, cam = ds.load(0, depth=False), ds.labels[0].camera
+    for p in search.predict(sample.rgb, cam):
+        if not p.has_pose:
+            continue
+        ref = p.refinement
+        assert ref["kind"] == "search" and {"accepted", "chosen", "score", "joint", "joint_ms", "first"} <= set(ref)
+        assert np.allclose(p.R, ref["R"]) and np.allclose(p.t, ref["t"])
+        if not ref["accepted"]:  # the joint fit's pose stands
+            assert np.allclose(p.R, ref["joint"]["R"]) and np.allclose(p.t, ref["joint"]["t"])
+    rows = evaluate(ds, DUCK, "lm", [("pvnet", "m", search)], oracle=False, count=2, progress=False)
+    by = {}
+    for r in rows:
+        by.setdefault(r["method"], []).append(r)
+    assert set(by) == {"pvnet", "pvnet:contour", "pvnet:joint", "pvnet:search"} and all(len(v) == 2 for v in by.values())
+    assert all(r["refinement"].startswith("search") for r in by["pvnet:search"] if r["pose_found"])
+    assert all(r["refinement"].startswith("joint") for r in by["pvnet:joint"] if r["pose_found"])
+    for r1, r2, r3 in zip(by["pvnet:contour"], by["pvnet:joint"], by["pvnet:search"]):
+        assert r1["pnp_ms"] <= r2["pnp_ms"] <= r3["pnp_ms"]
+        if r3["refinement"].startswith("search: kept the joint fit"):
+            assert r3["R_est"] == r2["R_est"] and r3["t_est_m"] == r2["t_est_m"]
