@@ -100,6 +100,9 @@ class SearchFit:
         rotation_deg: the angle between the chosen rotation and the joint fit's.
         joint: the joint fit (:meth:`JointFit.as_dict`), which ``pvbench evaluate`` scores as ``:joint``.
         joint_ms: its time.
+        candidates: the poses compared, the joint fit's first: ``hypothesis`` (-1 for the joint fit's), ``R``,
+            ``t``, ``miss`` (share of the mask outside the silhouette), ``extra`` (share of the silhouette
+            outside the mask), ``keypoints`` (the keypoint term) and ``score``.
         first, first_ms: the joint fit's own first stage (the contour fit at PnP's rotation) and its time.
     """
 
@@ -115,11 +118,13 @@ class SearchFit:
     joint_ms: float
     first: dict
     first_ms: float
+    candidates: tuple = ()
 
     def as_dict(self) -> dict:
         out = asdict(self)
         out["R"] = [[float(v) for v in row] for row in self.R]
         out["t"] = [float(v) for v in self.t]
+        out["candidates"] = [dict(c) for c in self.candidates]
         return out
 
 
@@ -174,9 +179,9 @@ def search_pose(joint: JointFit, joint_ms: float, K: np.ndarray, image_to_view: 
     docstring). Arguments as :func:`pvbench.pvnet.joint.fit_pose`'s, with ``joint`` its outcome."""
     R0, t0 = np.asarray(joint.R, np.float64), np.asarray(joint.t, np.float64)
 
-    def stand(reason: str, score=float("nan")) -> SearchFit:
+    def stand(reason: str, score=float("nan"), candidates=()) -> SearchFit:
         return SearchFit(R0.copy(), t0.copy(), False, reason, -1, float(score), float(score), 0.0,
-                         joint.as_dict(), float(joint_ms), joint.first, joint.first_ms)
+                         joint.as_dict(), float(joint_ms), joint.first, joint.first_ms, tuple(candidates))
 
     K = np.asarray(K, np.float64)
     edges = mask_edges(logit, 1)
@@ -223,19 +228,28 @@ def search_pose(joint: JointFit, joint_ms: float, K: np.ndarray, image_to_view: 
         screened.append((miss + config.screen_extra_weight * extra, i, R, t))
     screened.sort(key=lambda s: s[0])
     wide = JointConfig(**{**asdict(joint_config), "max_rotation_deg": 180.0})
-    best_score = joint_score = choice(parts(R0, t0))
+    candidates = []
+
+    def compare(i: int, R: np.ndarray, t: np.ndarray) -> float:
+        miss, extra, kp = parts(R, t)
+        score = float(choice((miss, extra, kp)))
+        candidates.append({"hypothesis": int(i), "R": [[float(v) for v in row] for row in R],
+                           "t": [float(v) for v in t], "miss": miss, "extra": extra, "keypoints": kp, "score": score})
+        return score
+
+    best_score = joint_score = compare(-1, R0, t0)
     best = (-1, R0, t0)
     for _, i, R, t in screened[:config.starts]:
         fit = fit_pose(R, t, K, image_to_view, logit, vertices, faces, keypoints_3d, keypoints_2d, cov, contour,
                        wide, surface, pnp)
         if not (np.all(np.isfinite(fit.R)) and np.all(np.isfinite(fit.t)) and fit.t[2] > 0):
             continue
-        score = choice(parts(fit.R, fit.t))
+        score = compare(i, fit.R, fit.t)
         if score < best_score:
             best_score, best = score, (i, fit.R, fit.t)
     i, R, t = best
     if i < 0:
-        return stand("the joint fit's pose scored best", joint_score)
+        return stand("the joint fit's pose scored best", joint_score, candidates)
     return SearchFit(np.asarray(R, np.float64).copy(), np.asarray(t, np.float64).copy(), True, "", int(i),
                      float(best_score), float(joint_score), _angle_deg(R0, R), joint.as_dict(), float(joint_ms),
-                     joint.first, joint.first_ms)
+                     joint.first, joint.first_ms, tuple(candidates))

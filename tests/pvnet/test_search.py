@@ -79,6 +79,11 @@ def test_the_search_finds_a_rotation_the_local_fit_cannot_reach(duck, keypoints)
     assert _angle(found.R, R) < 3 and np.linalg.norm(found.t - t_true) < 0.01
     assert found.score < found.joint_score and abs(found.rotation_deg - _angle(found.R, stuck.R)) < 1e-6
     assert np.array_equal(found.joint["R"], stuck.as_dict()["R"]) and found.first == stuck.first
+    scores = [c["score"] for c in found.candidates]  # the joint fit's pose, then the fits from 3 hypotheses
+    assert [c["hypothesis"] for c in found.candidates][0] == -1 and len(scores) == 4
+    assert found.score == min(scores) and found.joint_score == scores[0]
+    chosen = next(c for c in found.candidates if c["hypothesis"] == found.chosen)
+    assert np.allclose(chosen["R"], found.R) and chosen["miss"] < found.candidates[0]["miss"]
     right = fit_pose(R, t_true, K, m, logit, V, F, keypoints, uv, cov, surface=surface)
     kept = search_pose(right, 1.0, K, m, logit, V, F, keypoints, uv, cov, surface=surface)
     assert _angle(kept.R, R) < 2 and np.linalg.norm(kept.t - t_true) < 0.005

@@ -1,0 +1,73 @@
+"""Probe: the rotation search's choice weights (``SearchConfig.extra_weight``, ``keypoint_weight``) on one
+model's targets.
+
+Runs ``Predictor(refine="search")`` once per target, keeps every compared pose (the joint fit's and the fits
+from the screened hypotheses, with their score parts: the mask outside the silhouette, the silhouette outside
+the mask, the keypoint term), and then, for each pair of weights on a grid, counts the targets whose chosen
+pose passes the 2D-projection test (5 px) and ADD(-S) (0.1 d). The screen itself is not re-run, so the grid
+varies only the choice among the same candidates. Also prints how many targets have any passing candidate
+(the best a choice could do) and writes the candidates to OUT.json.
+
+usage: .venv/bin/python scripts/experiments/search_weights.py MODEL_DIR PROTOCOLS_DIR OBJECT PROTOCOLS COUNT OUT.json
+   e.g. .venv/bin/python scripts/experiments/search_weights.py workspace/exp-jitter/models/jitter-0.85-1.2 \\
+            workspace/exp-jitter/protocols duck lm,lmo 60 workspace/search-duck.json
+"""
+import json
+import sys
+
+import numpy as np
+import torch
+
+from pvbench.benchmark.evaluate import model_points, score
+from pvbench.dataset.reader import BopDataset
+from pvbench.pvnet.predict import Predictor
+
+torch.set_num_threads(2)
+model, root, obj, protocols, count, out = sys.argv[1:7]
+predictor = Predictor(model, device="cpu", refine="search")
+obj_id = predictor.meta.objects[0].id
+targets = []
+for proto in protocols.split(","):
+    ds = BopDataset(f"{root}/{proto}/{obj}", "test")
+    info, mesh = ds.models.info(obj_id), ds.models.mesh(obj_id)
+    pts = model_points(np.asarray(mesh.vertices))
+    n = 0
+    for lab in ds.labels:
+        for t in lab.targets:
+            if n >= int(count) or t.obj_id != obj_id:
+                continue
+            n += 1
+            pred = {q.obj_id: q for q in predictor.predict(ds.load(lab, depth=False).rgb, lab.camera)}[obj_id]
+            cands = []
+            if pred.refinement is not None and pred.refinement.get("candidates"):
+                for c in pred.refinement["candidates"]:
+                    s = score(np.array(c["R"]), np.array(c["t"]), t.T_m2c, lab.camera.K, pts, info.diameter,
+                              info.symmetric)
+                    cands.append({k: c[k] for k in ("hypothesis", "miss", "extra", "keypoints")}
+                                 | {"proj_pass": bool(s["proj_pass"]), "add_pass": bool(s["add_pass"])})
+            targets.append({"protocol": proto, "im_id": int(lab.im_id), "candidates": cands})
+json.dump(targets, open(out, "w"))
+
+
+def chosen(cands, a, b):
+    return min(cands, key=lambda c: c["miss"] + a * c["extra"] + b * np.log1p(c["keypoints"]))
+
+
+print(f"{'extra_weight':>12} {'keypoint_weight':>15} " + " ".join(f"{p:>16}" for p in protocols.split(",")))
+rows = [("joint fit's pose", None, None)] + [(None, a, b) for a in (0.0, 0.3, 1.0, 3.0) for b in (0.0, 0.01, 0.05, 0.2)]
+for label, a, b in rows:
+    cells = []
+    for proto in protocols.split(","):
+        ts = [t for t in targets if t["protocol"] == proto]
+        picks = [(t["candidates"][0] if label else chosen(t["candidates"], a, b)) if t["candidates"] else None
+                 for t in ts]
+        proj = 100 * np.mean([bool(c and c["proj_pass"]) for c in picks])
+        add = 100 * np.mean([bool(c and c["add_pass"]) for c in picks])
+        cells.append(f"{proj:5.1f} / {add:5.1f}  ")
+    head = f"{label:>28}" if label else f"{a:>12g} {b:>15g}"
+    print(f"{head} " + " ".join(f"{c:>16}" for c in cells))
+best = []
+for proto in protocols.split(","):
+    ts = [t for t in targets if t["protocol"] == proto]
+    best.append(f"{proto}: {100 * np.mean([any(c['proj_pass'] for c in t['candidates']) for t in ts]):.1f}% 2D projection")
+print("any candidate passing:", ", ".join(best))
