@@ -7,8 +7,9 @@
 #   cos-pvnet                the second paper's network
 # then `pvbench evaluate` of the part's models on every protocol (each filtering variant also voted
 # with the plain filter: pvnet-vc/plain, cos-pvnet/plain; and each model's poses as PnP gives them, with
-# the contour fit's translation (rows labelled ':contour') and with the joint fit's rotation and
-# translation (REFINE=joint, rows ':joint'; REFINE=contour scores the first two only)) and `pvbench tables`.
+# the contour fit's translation (rows labelled ':contour'), with the joint fit's rotation and
+# translation (rows ':joint') and with the rotation search after it (REFINE=search, the default for `cpu`,
+# rows ':search'; REFINE=joint scores the first three only, REFINE=contour the first two)) and `pvbench tables`.
 #
 #   bash scripts/benchmark_cpu.sh                       # everything (several hours on 2 cores)
 #   PARTS=duck:0 bash scripts/benchmark_cpu.sh          # one part: duck, seed 0 (about an hour)
@@ -34,9 +35,9 @@ TEST_COUNT=${TEST_COUNT:-60}
 VC_STEPS=${VC_STEPS:-1500}
 STEPS=${STEPS:-}          # pvnet's and cos-pvnet's steps; empty: the profile's own (a smoke run sets fewer)
 PROFILE=${PROFILE:-cpu}   # tiny: a smoke run of the script itself
-# the pose refinement scored beside PnP's poses: joint (and its first stage, contour) for the cpu
-# profile's two-stage models
-if [ "$PROFILE" = cpu ]; then REFINE=${REFINE:-joint}; else REFINE=${REFINE:-none}; fi
+# the pose refinement scored beside PnP's poses: the rotation search (and its stages: joint, contour) for
+# the cpu profile's two-stage models
+if [ "$PROFILE" = cpu ]; then REFINE=${REFINE:-search}; else REFINE=${REFINE:-none}; fi
 ALL_VARIANTS="pvnet,pvnet-vc,pvnet+vc-head,cos-pvnet"
 VARIANTS=${VARIANTS:-$ALL_VARIANTS}
 for v in ${VARIANTS//,/ }; do
