@@ -48,7 +48,7 @@ from pvbench.geometry.raster import rasterize_silhouette
 from .contour import ContourConfig, ContourFit, _bilinear, _outline, _supersampled_intrinsics, fit_translation, mask_edges
 from .pnp import PnPConfig, _rodrigues, _whitening
 
-__all__ = ["JointConfig", "JointFit", "fit_pose", "surface_points"]
+__all__ = ["JointConfig", "JointFit", "fit_pose", "surface_points", "whitened_keypoints"]
 
 
 @dataclass(frozen=True)
@@ -128,6 +128,20 @@ def surface_points(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 
     return np.concatenate([V, P])
 
 
+def whitened_keypoints(keypoints_3d: np.ndarray, keypoints_2d: np.ndarray, cov: np.ndarray,
+                       pnp: PnPConfig = PnPConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The voted keypoints the fits use: ``(X, mu, W)``, the 3D keypoints, their votes and the whitening
+    matrices of the votes' covariances (as the uncertainty-driven PnP weighs them), for the keypoints with a
+    finite vote and covariance; None with fewer than 4."""
+    X = np.asarray(keypoints_3d, np.float64)
+    mu = np.asarray(keypoints_2d, np.float64)
+    C = np.asarray(cov, np.float64)
+    use = np.isfinite(mu).all(1) & np.isfinite(C).all((1, 2))
+    if use.sum() < 4:
+        return None
+    return X[use], mu[use], _whitening(C[use], pnp.cov_floor_px2)
+
+
 def _proj(Km: np.ndarray, Xc: np.ndarray) -> np.ndarray:
     """``(N, 2)`` pixels of camera-frame points under a general 3x3 intrinsic matrix."""
     p = Xc @ Km.T
@@ -172,13 +186,10 @@ def fit_pose(R: np.ndarray, t: np.ndarray, K: np.ndarray, image_to_view: np.ndar
     A = np.vstack([np.asarray(image_to_view, np.float64), [0.0, 0.0, 1.0]])
     K = np.asarray(K, np.float64)
     Kf = _supersampled_intrinsics(A @ K, f)
-    X = np.asarray(keypoints_3d, np.float64)
-    mu = np.asarray(keypoints_2d, np.float64)
-    C = np.asarray(cov, np.float64)
-    use = np.isfinite(mu).all(1) & np.isfinite(C).all((1, 2))
-    if use.sum() < 4:
+    voted = whitened_keypoints(keypoints_3d, keypoints_2d, cov, pnp)
+    if voted is None:
         return keep("fewer than 4 voted keypoints")
-    X, mu, W = X[use], mu[use], _whitening(C[use], pnp.cov_floor_px2)
+    X, mu, W = voted
     Y_all = surface if surface is not None else surface_points(vertices, faces, config.samples)
     tau = contour.tau * f
     w_kp = 1.0 / np.sqrt(len(X))

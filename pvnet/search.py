@@ -45,8 +45,8 @@ from pvbench.errors import PvbenchError
 from pvbench.geometry.raster import rasterize_silhouette
 
 from .contour import ContourConfig, mask_edges
-from .joint import JointConfig, JointFit, fit_pose, surface_points
-from .pnp import PnPConfig, _rodrigues, _whitening
+from .joint import JointConfig, JointFit, fit_pose, surface_points, whitened_keypoints
+from .pnp import PnPConfig, _rodrigues
 
 __all__ = ["SearchConfig", "SearchFit", "keypoint_translation", "rotation_offsets", "search_pose", "splat_silhouette"]
 
@@ -190,13 +190,10 @@ def search_pose(joint: JointFit, joint_ms: float, K: np.ndarray, image_to_view: 
     M = edges.mask
     h, w = edges.view_hw
     Kv = np.vstack([np.asarray(image_to_view, np.float64), [0.0, 0.0, 1.0]]) @ K
-    X = np.asarray(keypoints_3d, np.float64)
-    mu = np.asarray(keypoints_2d, np.float64)
-    C = np.asarray(cov, np.float64)
-    use = np.isfinite(mu).all(1) & np.isfinite(C).all((1, 2))
-    if use.sum() < 4:
+    voted = whitened_keypoints(keypoints_3d, keypoints_2d, cov, pnp)
+    if voted is None:
         return stand("fewer than 4 voted keypoints")
-    X, mu, W = X[use], mu[use], _whitening(C[use], pnp.cov_floor_px2)
+    X, mu, W = voted
     n_mask = max(int(M.sum()), 1)
     points = surface if surface is not None else surface_points(vertices, faces, joint_config.samples)
 

@@ -13,20 +13,7 @@ from pvbench.pvnet.search import (SearchConfig, keypoint_translation, rotation_o
                                   splat_silhouette)
 
 from test_contour import CROP, K, _scene  # the synthetic crop of the duck (the ``duck`` fixture: tests/conftest.py)
-
-
-def _angle(Ra, Rb) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1))))
-
-
-@pytest.fixture(scope="module")
-def keypoints(models):
-    return models.keypoints(models.id_of("duck"), 8)
-
-
-def _project(R, t, X):
-    p = (X @ R.T + t) @ K.T
-    return p[:, :2] / p[:, 2:]
+from test_joint import _angle, _project, keypoints  # noqa: F401 (keypoints: the duck's 3D keypoints, a fixture)
 
 
 def test_the_hypotheses_are_rotations_by_the_set_angles() -> None:
