@@ -48,7 +48,8 @@ from .contour import ContourConfig, mask_edges
 from .joint import JointConfig, JointFit, fit_pose, surface_points, whitened_keypoints
 from .pnp import PnPConfig, _rodrigues
 
-__all__ = ["SearchConfig", "SearchFit", "keypoint_translation", "rotation_offsets", "search_pose", "splat_silhouette"]
+__all__ = ["SearchConfig", "SearchFit", "keypoint_translation", "rotation_offsets", "search_pose",
+           "splat_silhouette"]
 
 
 @dataclass(frozen=True)

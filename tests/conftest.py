@@ -40,6 +40,12 @@ def duck(models):
     return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces), models.info(obj_id).diameter
 
 
+@pytest.fixture(scope="module")
+def duck_keypoints(models):
+    """The duck's 9 keypoints (8 FPS points and the centre), ``(9, 3)`` metres."""
+    return models.keypoints(models.id_of("duck"), 8)
+
+
 #: The longest test files (their set-ups and tests together, measured on 2 cores), run first: under
 #: pytest-xdist (`--dist loadfile`) a file runs on one worker, and a long file left for last keeps one
 #: worker busy while the other has nothing to do. A scheduling hint only: the order changes no result.
