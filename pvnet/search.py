@@ -45,7 +45,7 @@ from pvbench.errors import PvbenchError
 from pvbench.geometry.raster import rasterize_silhouette
 
 from .contour import ContourConfig, mask_edges
-from .joint import JointConfig, JointFit, fit_pose, surface_points, whitened_keypoints
+from .joint import JointConfig, JointFit, _angle_deg, fit_pose, surface_points, whitened_keypoints
 from .pnp import PnPConfig, _rodrigues
 
 __all__ = ["SearchConfig", "SearchFit", "keypoint_translation", "rotation_offsets", "search_pose",
@@ -164,10 +164,6 @@ def splat_silhouette(K: np.ndarray, R: np.ndarray, t: np.ndarray, points: np.nda
     out = np.zeros((height, width), np.uint8)
     out[uv[ok, 1], uv[ok, 0]] = 1
     return cv2.morphologyEx(out, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > 0
-
-
-def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1.0, 1.0))))
 
 
 def search_pose(joint: JointFit, joint_ms: float, K: np.ndarray, image_to_view: np.ndarray,
