@@ -214,6 +214,20 @@ def accuracy_table(df: pd.DataFrame, protocol: str, ref_dataset: str | None, met
     return Table(f"{protocol}-{key}", f"{protocol}: {label}, % of targets", header, rows, notes, long)
 
 
+#: The footnote of each refinement stage, by the prefix of its rows' ``refinement`` (``{kept}``: the share of
+#: targets with a pose whose stage's fit was kept; ``{fallback}``: the joint fit's share left at the contour fit).
+_REFINE_NOTES = (
+    ("contour", "PnP's rotation, and the translation fitted to the outline of the predicted mask (the contour fit, "
+                "kept for {kept:.0f}% of the targets with a pose; PnP's translation for the others)."),
+    ("joint", "rotation and translation fitted to the voted keypoints and the outline of the predicted mask "
+              "together (the joint fit, kept for {kept:.0f}% of the targets with a pose; the contour fit at PnP's "
+              "rotation for {fallback:.0f}%, PnP's pose for the others)."),
+    ("search", "the joint fit, then joint fits from other rotations, the pose kept whose silhouette agrees best "
+               "with the predicted mask (a searched pose for {kept:.0f}% of the targets with a pose; the joint "
+               "fit's own for the others)."),
+)
+
+
 def method_notes(sub: pd.DataFrame, methods: list[str]) -> list[str]:
     """One footnote per method whose models depart from their papers (the rows' ``model_notes``), and one per
     method whose poses were refined after PnP (the rows' ``refinement``), with how often the fit was kept."""
@@ -226,25 +240,12 @@ def method_notes(sub: pd.DataFrame, methods: list[str]) -> list[str]:
         if "refinement" in sub.columns:
             refined = rows["refinement"].astype(str)
             refined = refined[(refined != "") & (refined != "nan")]
-            contour = refined[refined.str.startswith("contour")]
-            if len(contour):
-                kept = 100 * float((contour == "contour").mean())
-                out.append(f"{m}: PnP's rotation, and the translation fitted to the outline of the predicted mask "
-                           f"(the contour fit, kept for {kept:.0f}% of the targets with a pose; PnP's translation "
-                           f"for the others).")
-            joint = refined[refined.str.startswith("joint")]
-            if len(joint):
-                kept = 100 * float((joint == "joint").mean())
-                fallback = 100 * float(joint.str.startswith("joint: kept the contour fit").mean())
-                out.append(f"{m}: rotation and translation fitted to the voted keypoints and the outline of the "
-                           f"predicted mask together (the joint fit, kept for {kept:.0f}% of the targets with a pose; "
-                           f"the contour fit at PnP's rotation for {fallback:.0f}%, PnP's pose for the others).")
-            search = refined[refined.str.startswith("search")]
-            if len(search):
-                kept = 100 * float((search == "search").mean())
-                out.append(f"{m}: the joint fit, then joint fits from other rotations, the pose kept whose silhouette "
-                           f"agrees best with the predicted mask (a searched pose for {kept:.0f}% of the targets "
-                           f"with a pose; the joint fit's own for the others).")
+            for stage, text in _REFINE_NOTES:
+                rows_of = refined[refined.str.startswith(stage)]
+                if len(rows_of):
+                    kept = 100 * float((rows_of == stage).mean())
+                    fallback = 100 * float(rows_of.str.startswith("joint: kept the contour fit").mean())
+                    out.append(f"{m}: " + text.format(kept=kept, fallback=fallback))
     return out
 
 
