@@ -20,6 +20,10 @@
 #                                                       # (re)train and re-score only these models; the
 #                                                       # other rows of the results, the oracle's too, are kept
 #
+# The evaluation runs each (protocol, model) pair and the oracle as a task of a local Ray instance on
+# EVAL_WORKERS CPUs when Ray is installed (pip install 'pvbench[ray]'; the same poses as one process, about
+# 1.7x faster here, as the pose refinement is single-threaded), else in this process (EVAL_EXECUTOR=local).
+#
 # Parts are object:seed; the default is the seeds 0, 1, 2 of duck and seed 0 of cat.
 # A finished model is skipped and an interrupted one resumed (--resume), so
 # re-running a command continues it; a model folder trained with other
@@ -38,6 +42,8 @@ PROFILE=${PROFILE:-cpu}   # tiny: a smoke run of the script itself
 # the pose refinement scored beside PnP's poses: the rotation search (and its stages: joint, contour) for
 # the cpu profile's two-stage models
 if [ "$PROFILE" = cpu ]; then REFINE=${REFINE:-search}; else REFINE=${REFINE:-none}; fi
+if "$VENV/bin/python" -c "import ray" 2>/dev/null; then EVAL_EXECUTOR=${EVAL_EXECUTOR:-ray}; else EVAL_EXECUTOR=${EVAL_EXECUTOR:-local}; fi
+EVAL_WORKERS=${EVAL_WORKERS:-2}
 ALL_VARIANTS="pvnet,pvnet-vc,pvnet+vc-head,cos-pvnet"
 VARIANTS=${VARIANTS:-$ALL_VARIANTS}
 for v in ${VARIANTS//,/ }; do
@@ -89,7 +95,8 @@ for part in ${PARTS//,/ }; do
   for v in ${VARIANTS//,/ }; do names="$names${names:+,}$v-$obj-$PROFILE$sfx"; done
   oracle=()
   [ "$VARIANTS" != "$ALL_VARIANTS" ] && oracle=(--no-oracle)  # a partial re-score keeps the oracle's rows
-  "$PV" evaluate --objects "$obj" --models "$names" --count "$TEST_COUNT" --rerender --refine "$REFINE" "${oracle[@]}"
+  "$PV" evaluate --objects "$obj" --models "$names" --count "$TEST_COUNT" --rerender --refine "$REFINE" "${oracle[@]}" \
+    --executor "$EVAL_EXECUTOR" --workers "$EVAL_WORKERS"
   "$PV" tables --quiet --headline "$HEADLINE"
   log "$part done"
 done
