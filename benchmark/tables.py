@@ -301,10 +301,25 @@ CONTROLS = {"pvnet-vc": "pvnet+vc-head"}
 
 
 def _comparisons(methods: list[str]) -> list[tuple[str, str]]:
-    """``(method, baseline)`` pairs: every method against pvnet, and against its control where it has one."""
-    pairs = [(m, "pvnet") for m in methods if m not in ("pvnet", "oracle")]
-    pairs += [(m, c) for m, c in CONTROLS.items() if m in methods and c in methods]
-    return pairs
+    """``(method, baseline)`` pairs: every method against pvnet, and against its control where it has one, each
+    within one refinement stage (``pvnet-vc:search`` against ``pvnet:search``: the same pose refinement after
+    each network, so that a difference is the networks')."""
+    present = set(methods)
+
+    def staged(name: str, stage: str) -> str:
+        return f"{name}:{stage}" if stage else name
+
+    pairs, controls = [], []
+    for m in methods:
+        if m == "oracle":
+            continue
+        name, _, stage = m.partition(":")
+        base = staged("pvnet", stage)
+        if m != base and base in present:
+            pairs.append((m, base))
+        if name in CONTROLS and staged(CONTROLS[name], stage) in present:
+            controls.append((m, staged(CONTROLS[name], stage)))
+    return pairs + controls
 
 
 def paired_table(df: pd.DataFrame, protocol: str, metric: tuple[str, str, str]) -> Table | None:

@@ -186,3 +186,24 @@ def test_model_notes_split_at_semicolons_outside_brackets():
     assert split_notes("cpu profile: 6,000 steps (the same budget; fewer steps per second); no ImageNet weights") == [
         "cpu profile: 6,000 steps (the same budget; fewer steps per second)", "no ImageNet weights"]
     assert split_notes("") == [] and split_notes("nan") == []
+
+
+def test_paired_tests_compare_networks_within_one_refinement_stage():
+    # PnP rows and ':search' rows of pvnet, pvnet-vc and its control: each network is compared with pvnet (and
+    # pvnet-vc with its control) under the same pose refinement, never a searched pose with PnP's
+    from pvbench.benchmark.tables import paired_table
+
+    base = fake_results()
+    base = base[base["variant"].isin(["pvnet", "pvnet-vc"])]
+    control = base[base["variant"] == "pvnet"].assign(method="pvnet+vc-head", model=lambda d: d["model"] + "+h")
+    df = pd.concat([base, control])
+    df = pd.concat([df, df.assign(method=df["method"] + ":search", refinement="search")], ignore_index=True)
+    table = paired_table(df, "lm", ("add_pass", "ADD(-S)", "add"))
+    pairs = sorted({(r["method"], r["baseline"]) for r in table.long})
+    assert pairs == sorted([
+        ("pvnet-vc", "pvnet"), ("pvnet+vc-head", "pvnet"), ("pvnet-vc", "pvnet+vc-head"),
+        ("pvnet-vc:search", "pvnet:search"), ("pvnet+vc-head:search", "pvnet:search"),
+        ("pvnet-vc:search", "pvnet+vc-head:search")])
+    # the control is pvnet's own rows under another label: no target differs
+    same = [r for r in table.long if r["method"].startswith("pvnet+vc-head")]
+    assert same and all(r["only_method"] == 0 == r["only_baseline"] for r in same)
