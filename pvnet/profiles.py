@@ -44,8 +44,10 @@ every variant so that they compare:
   hold ``pvnet`` to about 30 minutes on a 2-core CPU without native bf16
   (AMD EPYC, AVX2: duck 30-31 minutes of running time, cat 34-37, the
   first epoch's image decoding included) and near 12 on one with it.
-  \* ``cos-pvnet`` computes about 0.8x ``pvnet``'s steps per second, so
-  its registry entry gives it 2,400: every variant gets the same time,
+  \* ``cos-pvnet`` computes about 0.8x ``pvnet``'s steps per second (on
+  the CPU with native bf16; 0.68x on the AVX2 one, where its 2,400 steps
+  took 34 minutes, about 12% more time than ``pvnet``'s), so its registry
+  entry gives it 2,400: every variant gets about the same time,
   not the same steps, and its models say so (a ``deviations`` note in
   ``model.json`` and the tables' footnotes);
 * the object crop's scale jitter narrowed to x0.85-1.2 (the papers'
