@@ -43,7 +43,7 @@ every variant so that they compare:
   warm-up and a cosine decay to 2% of it, 3,000 steps of batch 16, which
   hold ``pvnet`` to about 30 minutes on a 2-core CPU without native bf16
   (AMD EPYC, AVX2: duck 30-31 minutes of running time, cat 34-37, the
-  first epoch's image decoding included) and near 12 on one with it.
+  first epoch's image decoding included) and about 11 on one with it.
   \* ``cos-pvnet`` computes about 0.8x ``pvnet``'s steps per second (on
   the CPU with native bf16; 0.68x on the AVX2 one, where its 2,400 steps
   took 34 minutes, about 12% more time than ``pvnet``'s), so its registry
