@@ -21,8 +21,8 @@
 #                                                       # other rows of the results, the oracle's too, are kept
 #
 # The evaluation runs each (protocol, model) pair and the oracle as a task of a local Ray instance on
-# EVAL_WORKERS CPUs when Ray is installed (pip install 'pvbench[ray]'; the same poses as one process, about
-# 1.7x faster here, as the pose refinement is single-threaded), else in this process (EVAL_EXECUTOR=local).
+# EVAL_WORKERS CPUs when Ray is installed (pip install 'pvbench[ray]'; the same poses as one process, two
+# pairs at once, as the pose refinement is single-threaded), else in this process (EVAL_EXECUTOR=local).
 #
 # Parts are object:seed; the default is the seeds 0, 1, 2 of duck and seed 0 of cat.
 # A finished model is skipped and an interrupted one resumed (--resume), so
