@@ -19,17 +19,24 @@ __all__ = ["methods_in_order", "overlay_folders", "overlay_grid", "plot_curves",
 
 def methods_in_order(df: pd.DataFrame) -> list[str]:
     """The ``method`` labels of ``df``: the oracle, then each registered variant followed by its
-    controls and filter swaps (``pvnet+vc-head``, ``pvnet-vc/plain``), then the rest by name."""
+    controls and filter swaps (``pvnet+vc-head``, ``pvnet-vc/plain``), then the rest by name; each label's
+    refined rows follow it in the order of the refinement's stages (``pvnet``, ``pvnet:contour``,
+    ``pvnet:joint``, ``pvnet:search``, then ``pvnet+vc-head``...)."""
     import re
 
     from pvbench.benchmark.tables import method_order
+    from pvbench.pvnet.contour import REFINEMENTS
 
     order = method_order()
 
-    def key(label: str) -> tuple[int, int, str]:
-        base = re.split(r"[/+@]", label, maxsplit=1)[0]
+    def key(label: str) -> tuple[int, int, str, int, str]:
+        unrefined, _, stage = label.partition(":")
+        stage, at, model = stage.partition("@")  # "pvnet:search@folder": the folder belongs to the label
+        unrefined += at + model
+        base = re.split(r"[/+@]", unrefined, maxsplit=1)[0]
         rank = order.index(base) if base in order else len(order)
-        return (rank, 0 if label == base else 1, label)
+        stage_rank = REFINEMENTS.index(stage) if stage in REFINEMENTS else (0 if not stage else len(REFINEMENTS))
+        return (rank, 0 if unrefined == base else 1, unrefined, stage_rank, stage)
 
     return sorted(df["method"].unique(), key=key)
 

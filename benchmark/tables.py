@@ -232,11 +232,22 @@ def method_notes(sub: pd.DataFrame, methods: list[str]) -> list[str]:
     """One footnote per method whose models depart from their papers (the rows' ``model_notes``), and one per
     method whose poses were refined after PnP (the rows' ``refinement``), with how often the fit was kept."""
     out = []
+    if "model_notes" in sub.columns:
+        # a model's note once, for every label scoring it: "cos-pvnet, cos-pvnet/plain and their refined rows: ..."
+        by_note: dict[str, list[str]] = {}
+        for m in methods:
+            rows = sub[sub["method"] == m]
+            for t in sorted({t for v in rows["model_notes"].astype(str) for t in split_notes(v) if t}):
+                by_note.setdefault(t, []).append(m)
+        for t, labels in by_note.items():
+            unrefined = list(dict.fromkeys(m.partition(":")[0] for m in labels))
+            refined = any(":" in m for m in labels)
+            names = ", ".join(unrefined[:-1]) + " and " + unrefined[-1] if len(unrefined) > 1 else unrefined[0]
+            if refined:
+                names += " (and their refined rows)" if len(unrefined) > 1 else " (and its refined rows)"
+            out.append(f"{names}: {t}.")
     for m in methods:
         rows = sub[sub["method"] == m]
-        if "model_notes" in sub.columns:
-            texts = sorted({t for v in rows["model_notes"].astype(str) for t in split_notes(v) if t})
-            out += [f"{m}: {t}." for t in texts]
         if "refinement" in sub.columns:
             refined = rows["refinement"].astype(str)
             refined = refined[(refined != "") & (refined != "nan")]

@@ -207,3 +207,23 @@ def test_paired_tests_compare_networks_within_one_refinement_stage():
     # the control is pvnet's own rows under another label: no target differs
     same = [r for r in table.long if r["method"].startswith("pvnet+vc-head")]
     assert same and all(r["only_method"] == 0 == r["only_baseline"] for r in same)
+
+
+def test_refined_rows_follow_their_network_and_a_model_note_is_said_once(tmp_path):
+    df = fake_results()
+    note = "cpu profile: 2,400 steps, where its other variants train 3,000"
+    df.loc[df["variant"] == "cos-pvnet", "model_notes"] = note
+    staged = [df]
+    for stage in ("search", "joint"):  # written out of order: the tables order the stages
+        for v in ("pvnet", "cos-pvnet"):
+            staged.append(df[df["variant"] == v].assign(method=f"{v}:{stage}", refinement=stage))
+    plain = df[df["variant"] == "cos-pvnet"].assign(method="cos-pvnet/plain")
+    write_results(tmp_path / "results.csv", pd.concat([*staged, plain], ignore_index=True))
+    build(read_results(tmp_path / "results.csv"), tmp_path / "out", {"lm": "LINEMOD", "lmo": "LM-O"}, None)
+    md = (tmp_path / "out" / "tables" / "lm-add.md").read_text()
+    header = md.splitlines()[2]
+    columns = [c.strip().removesuffix(" (measured)") for c in header.split("|")[2:] if "(measured)" in c]
+    assert columns == ["oracle", "pvnet", "pvnet:joint", "pvnet:search", "pvnet-vc", "cos-pvnet", "cos-pvnet:joint",
+                       "cos-pvnet:search", "cos-pvnet/plain"]
+    assert md.count(note) == 1
+    assert f"_cos-pvnet and cos-pvnet/plain (and their refined rows): {note}._" in md
