@@ -23,6 +23,12 @@ threads; default 1 and 2: one thread stands in for a Pi-class board):
 * **network alone at 640x480** (one 1x3x480x640 pass, as a full-image model
   runs): the median ms and its frames per second.
 
+``--refine contour|joint|search`` (two-stage models) adds the pose refinement
+of ``pvbench predict --refine`` to the pipeline: its time is a stage of its
+own (``refine``, in the end-to-end and tracking totals), and the accuracy is
+that of the refined poses (the ``cpu`` profile's benchmark scores
+``search``). The refinement is numpy / scipy on one core whatever the runtime.
+
 Accuracy (2 threads): every target of each protocol (default ``lm``, ``lmo``,
 from ``$PVBENCH_WORKSPACE/protocols/<protocol>/<object>``) predicted with each
 runtime and scored as ``pvbench evaluate`` scores (ADD(-S) < 0.1 d, 2D
@@ -53,7 +59,7 @@ from pvbench.errors import PvbenchError
 RUNTIMES = ("torch-fp32", "torch-bf16", "onnx-fp32", "onnx-int8")
 #: ADD(-S) points an int8 model may lose before the table marks it
 INT8_ADD_TOLERANCE = 2.0
-STAGES = ("decode", "prepare", "network", "voting", "pnp")
+STAGES = ("decode", "prepare", "network", "voting", "pnp", "refine")
 
 
 @dataclass(frozen=True)
@@ -70,6 +76,7 @@ class InferBenchOptions:
         accuracy: score each protocol's targets per runtime (off: speed only).
         accuracy_count: score only the first this many images of each protocol (None: every image).
         calibrate: the int8 calibration dataset (default: the model's training set).
+        refine: the pose refinement after PnP (:data:`pvbench.pvnet.contour.REFINEMENTS`; ``"none"``: PnP's pose).
         json: also write the results here.
     """
 
@@ -83,6 +90,7 @@ class InferBenchOptions:
     accuracy: bool = True
     accuracy_count: int | None = None
     calibrate: Path | None = None
+    refine: str = "none"
     json: Path | None = None
 
     def check(self) -> None:
@@ -97,6 +105,10 @@ class InferBenchOptions:
             raise PvbenchError(f"--count must be at least 1, got {self.count}")
         if self.accuracy_count is not None and self.accuracy_count < 1:
             raise PvbenchError(f"--accuracy-count must be at least 1, got {self.accuracy_count}")
+        from pvbench.pvnet.contour import REFINEMENTS
+
+        if self.refine not in REFINEMENTS:
+            raise PvbenchError(f"--refine: unknown {self.refine!r}; known: {', '.join(REFINEMENTS)}")
 
 
 def _protocol_sets(opts: InferBenchOptions, obj: str) -> dict[str, Path]:
@@ -128,8 +140,8 @@ def _predictor(opts: InferBenchOptions, runtime: str, threads: int, files: dict[
 
     torch.set_num_threads(threads)
     if runtime.startswith("torch"):
-        return Predictor(opts.model, device="cpu", precision=runtime.split("-")[1])
-    return Predictor(files[runtime], runtime="onnx", threads=threads)
+        return Predictor(opts.model, device="cpu", precision=runtime.split("-")[1], refine=opts.refine)
+    return Predictor(files[runtime], runtime="onnx", threads=threads, refine=opts.refine)
 
 
 def _time_one(predictor, path: Path, camera, prior=None) -> tuple[dict[str, float], Any]:
@@ -142,7 +154,8 @@ def _time_one(predictor, path: Path, camera, prior=None) -> tuple[dict[str, floa
     t2 = time.perf_counter()
     tm = pred.timings_ms
     out = {"decode": 1000 * (t1 - t0), "prepare": tm.get("prepare", 0.0), "network": tm.get("network", 0.0),
-           "voting": tm.get("voting", 0.0) + tm.get("first_pass_voting", 0.0), "pnp": tm.get("pnp", 0.0)}
+           "voting": tm.get("voting", 0.0) + tm.get("first_pass_voting", 0.0), "pnp": tm.get("pnp", 0.0),
+           "refine": tm.get("refine", 0.0)}
     out["total"] = 1000 * (t2 - t0)
     return out, pred
 
@@ -205,6 +218,7 @@ def measure(opts: InferBenchOptions) -> dict[str, Any]:
              for lab in first.labels[: opts.count + opts.warmup]]
     result: dict[str, Any] = {"model": str(opts.model), "variant": meta.variant, "object": meta.objects[0].name,
                               "cpu": _cpu_name(), "load_average": os.getloadavg()[0], "torch": torch.__version__,
+                              "refine": opts.refine,
                               "timed_images": len(timed) - min(opts.warmup, len(timed) - 1), "rows": [],
                               "accuracy": {}}
     import onnxruntime
@@ -274,24 +288,29 @@ def _cpu_name() -> str:
 
 def format_tables(result: dict[str, Any]) -> str:
     """The speed table and the accuracy table, Markdown."""
-    lines = [f"### Inference, {result['variant']} ({result['object']}), image file in, pose out",
+    refine = result.get("refine", "none")
+    refined = refine != "none"
+    lines = [f"### Inference, {result['variant']} ({result['object']}), image file in, pose out"
+             + (f", refined ({refine})" if refined else ""),
              "",
              f"_{result['cpu']}, load average {result['load_average']:.2f}, torch {result['torch']}, "
              f"onnxruntime {result.get('onnxruntime', '-')}; medians over {result['timed_images']} images_",
              "",
              "| runtime | threads | end to end fps | total ms | decode | prepare | network | voting | PnP | "
-             "tracking fps (ms) | network alone at 640x480: ms (fps) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             + ("refine | " if refined else "") + "tracking fps (ms) | network alone at 640x480: ms (fps) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if refined else "")]
     for r in result["rows"]:
         m = r["ms"]
         track = f"{r['tracking_fps']:.1f} ({r['tracking_ms']:.1f})" if "tracking_fps" in r else "-"
+        ref = f"{m.get('refine', 0.0):.1f} | " if refined else ""
         lines.append(f"| {r['runtime']} | {r['threads']} | {r['fps']:.1f} | {m['total']:.1f} | {m['decode']:.1f} | "
-                     f"{m['prepare']:.1f} | {m['network']:.1f} | {m['voting']:.1f} | {m['pnp']:.1f} | {track} | "
+                     f"{m['prepare']:.1f} | {m['network']:.1f} | {m['voting']:.1f} | {m['pnp']:.1f} | {ref}{track} | "
                      f"{r['network_640x480_ms']:.0f} ({r['network_640x480_fps']:.1f}) |")
     pipeline = result["rows"][0]["pipeline"] if result["rows"] else "-"
     lines += ["", f"_end to end: the model's own pipeline ({pipeline}), file to pose; network: every pass's network "
                   "time; voting: every pass's voting; tracking: the same with a pose prior placing the crop (here "
-                  "the label's pose, standing in for a tracker's prediction), so the whole-image pass is skipped_"]
+                  "the label's pose, standing in for a tracker's prediction), so the whole-image pass is skipped"
+              + (f"; refine: the pose refinement `{refine}` after PnP, in both totals" if refined else "") + "_"]
     if result["accuracy"]:
         protos = list(next(iter(result["accuracy"].values())).keys())
         protos = [p for p in protos if isinstance(result["accuracy"][next(iter(result["accuracy"]))][p], dict)]
@@ -311,6 +330,7 @@ def format_tables(result: dict[str, Any]) -> str:
             lines.append(f"| {runtime} | " + " | ".join(cells) + f" | {kd} |")
         n = {p: next(iter(result["accuracy"].values()))[p]["targets"] for p in protos}
         lines += ["", "_accuracy at the largest thread count, " + ", ".join(f"{p}: {n[p]} targets" for p in protos)
+                  + (f", poses refined by `{refine}`" if refined else ", PnP's poses")
                   + f"; (change against torch fp32, points); an int8 model losing more than {INT8_ADD_TOLERANCE:g} "
                   "points of ADD(-S) is marked_"]
     return "\n".join(lines)

@@ -148,6 +148,9 @@ def _infer_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-accuracy", action="store_true", help="time only")
     parser.add_argument("--accuracy-count", type=int, help="score only the first N images of each protocol (all)")
     parser.add_argument("--calibrate", type=Path, help="int8 calibration dataset (the model's training set)")
+    parser.add_argument("--refine", default="none", choices=("none", "contour", "joint", "search"),
+                        help="the pose refinement after PnP, timed and scored (none; two-stage models: contour, "
+                             "joint, search as in pvbench predict)")
     parser.add_argument("--json", type=Path, help="also write the results as JSON")
 
 
@@ -157,7 +160,8 @@ def _infer_run(args: argparse.Namespace) -> int:
     run(InferBenchOptions(
         model=args.model, protocols=_list(args.protocols) or ("lm",), protocols_dir=args.protocols_dir,
         runtimes=_list(args.runtimes) or (), threads=_ints(args.threads, "--threads", "1,2"), count=args.count,
-        accuracy=not args.no_accuracy, accuracy_count=args.accuracy_count, calibrate=args.calibrate, json=args.json,
+        accuracy=not args.no_accuracy, accuracy_count=args.accuracy_count, calibrate=args.calibrate,
+        refine=args.refine, json=args.json,
     ))
     return 0
 

@@ -247,3 +247,23 @@ def test_bench_infer_times_every_runtime_and_scores_each(trained, tmp_path) -> N
     for bad, field in (({"count": 0}, "--count"), ({"accuracy_count": 0}, "--accuracy-count")):
         with pytest.raises(PvbenchError, match=f"{field} must be at least 1, got 0"):
             InferBenchOptions(model=models["cos-pvnet"], **bad).check()
+    with pytest.raises(PvbenchError, match="--refine: unknown 'icp'; known: none, contour, joint, search"):
+        InferBenchOptions(model=models["cos-pvnet"], refine="icp").check()
+
+
+def test_bench_infer_times_and_scores_the_refined_pipeline(trained, tmp_path) -> None:
+    root, data, models = trained
+    protos = tmp_path / "protocols"
+    (protos / "lm").mkdir(parents=True)
+    (protos / "lm" / "duck").symlink_to(data)
+    out = tmp_path / "infer.json"
+    p = _ok(cli("bench", "infer", "--model", str(models["pvnet"]), "--protocols-dir", str(protos), "--protocols", "lm",
+                "--runtimes", "torch-fp32,onnx-fp32", "--threads", "1", "--count", "2", "--accuracy-count", "3",
+                "--refine", "joint", "--json", str(out)))
+    result = json.loads(out.read_text())
+    assert result["refine"] == "joint"
+    for r in result["rows"]:
+        ms = r["ms"]
+        assert ms["refine"] > 0 and ms["total"] >= ms["network"] + ms["refine"]
+    assert "| refine |" in p.stdout and "poses refined by `joint`" in p.stdout
+    assert result["accuracy"]["onnx-fp32"]["lm"]["targets"] == result["accuracy"]["torch-fp32"]["lm"]["targets"] == 3
