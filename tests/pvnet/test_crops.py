@@ -539,13 +539,16 @@ def test_refine_joint_moves_the_rotation_and_scores_pnps_pose_beside_it(crop_mod
             assert r2["R_est"] != r0["R_est"]
 
 
-@pytest.mark.parametrize("command", ["evaluate", "predict"])
+@pytest.mark.parametrize("command", ["evaluate", "predict", "bench infer"])
 def test_cli_refine_choices_are_the_predictors(command: str) -> None:
     from pvbench.cli import build_parser
     from pvbench.pvnet.contour import REFINEMENTS
 
-    parser = build_parser([command])
-    sub = next(a for a in parser._actions if a.dest == "command").choices[command]
+    words = command.split()
+    parser = build_parser(words[:1])
+    sub = next(a for a in parser._actions if a.dest == "command").choices[words[0]]
+    for word in words[1:]:  # "bench infer": the benchmark's own parser
+        sub = next(a for a in sub._actions if a.dest == "benchmark").choices[word]
     option = next(a for a in sub._actions if "--refine" in a.option_strings)
     assert tuple(option.choices) == REFINEMENTS and option.default == REFINEMENTS[0] == "none"
 
