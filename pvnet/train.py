@@ -560,7 +560,9 @@ def run_deviations(opts: TrainOptions, profile: Profile) -> list[str]:
             and "epochs" not in opts.overrides and shared.steps and profile.steps
             and profile.steps != shared.steps):
         out.append(f"{profile.name} profile: {profile.steps:,} steps, where its other variants train "
-                   f"{shared.steps:,} (the same time budget: {opts.variant} computes fewer steps per second)")
+                   f"{shared.steps:,} (about the same time where {opts.variant} computes {profile.steps / shared.steps:.2g}x "
+                   f"their steps per second, as measured on a CPU with native bf16; model.json records this "
+                   f"run's time)")
     return out
 
 

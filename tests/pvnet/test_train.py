@@ -462,8 +462,9 @@ def test_the_paper_profile_without_imagenet_weights_says_so(tmp_path):
 
 
 def test_a_variant_with_fewer_steps_in_a_profile_says_so(tmp_path):
-    """cos-pvnet's cpu run is shorter than the other variants' (the same 30-minute budget): said, and the
-    numbers come from the profile, so they cannot drift from what is trained."""
+    """cos-pvnet's cpu run is shorter than the other variants' (about the same time on a CPU with native
+    bf16): said, with the ratio, and the numbers come from the profile, so they cannot drift from what is
+    trained."""
     from pvbench.pvnet.train import TrainOptions, _resolve_profile, get_profile, run_deviations
 
     base = dict(objects=("duck",), data=tmp_path, profile="cpu")
@@ -472,6 +473,7 @@ def test_a_variant_with_fewer_steps_in_a_profile_says_so(tmp_path):
     assert profile.steps < get_profile("cpu").steps == _resolve_profile(TrainOptions(variant="pvnet", **base)).steps
     (note,) = run_deviations(cos, profile)
     assert f"{profile.steps:,} steps" in note and f"{get_profile('cpu').steps:,}" in note
+    assert f"{profile.steps / get_profile('cpu').steps:.2g}x" in note and "model.json" in note
     # the user's own length is not the profile's budget: nothing to say
     own = TrainOptions(variant="cos-pvnet", overrides={"steps": 100}, **base)
     assert run_deviations(own, _resolve_profile(own)) == []
