@@ -1,5 +1,8 @@
 """The figures of ``pvbench tables``: accuracy against occlusion, accuracy-threshold curves, overlay grids.
 
+The two plots show each network at its last refinement stage (``pvnet:search``, not also ``pvnet``,
+``pvnet:contour``, ``pvnet:joint``); the tables hold every stage.
+
 PNG files written atomically; the same inputs give byte-identical files
 (matplotlib's Agg backend without metadata).
 """
@@ -14,7 +17,38 @@ import pandas as pd
 from pvbench.dataset.atomic import atomic_write_bytes
 from pvbench.workspace import overlays_dir
 
-__all__ = ["methods_in_order", "overlay_folders", "overlay_grid", "plot_curves", "plot_occlusion"]
+__all__ = ["final_stages", "methods_in_order", "overlay_folders", "overlay_grid", "plot_curves", "plot_occlusion"]
+
+
+def _split_stage(label: str) -> tuple[str, str]:
+    """A method label without its refinement stage, and the stage (``""`` for PnP's poses):
+    ``"pvnet/plain:search@folder"`` -> (``"pvnet/plain@folder"``, ``"search"``), ``"pvnet:full:joint"`` ->
+    (``"pvnet:full"``, ``"joint"``); other suffixes (``:full``, ``:first-verified``, ``:onnx``) stay."""
+    from pvbench.pvnet.contour import REFINEMENTS
+
+    base, at, folder = label.partition("@")  # "pvnet:search@folder": the folder belongs to the whole label
+    parts = base.split(":")
+    stages = [p for p in parts[1:] if p in REFINEMENTS and p != "none"]
+    kept = [parts[0]] + [p for p in parts[1:] if p not in stages]
+    return ":".join(kept) + at + folder, stages[0] if stages else ""
+
+
+def final_stages(labels) -> list[str]:
+    """Of ``labels`` (in their order), each network's last refinement stage only: ``pvnet``,
+    ``pvnet:contour``, ``pvnet:joint``, ``pvnet:search`` -> ``pvnet:search``. The figures compare
+    networks at the pose they end with; every stage stays in the tables."""
+    from pvbench.pvnet.contour import REFINEMENTS
+
+    def rank(stage: str) -> int:
+        return REFINEMENTS.index(stage) if stage in REFINEMENTS else (0 if not stage else len(REFINEMENTS))
+
+    best: dict[str, str] = {}
+    for label in labels:
+        unrefined, stage = _split_stage(label)
+        if unrefined not in best or rank(stage) > rank(_split_stage(best[unrefined])[1]):
+            best[unrefined] = label
+    keep = set(best.values())
+    return [m for m in labels if m in keep]
 
 
 def methods_in_order(df: pd.DataFrame) -> list[str]:
@@ -30,9 +64,7 @@ def methods_in_order(df: pd.DataFrame) -> list[str]:
     order = method_order()
 
     def key(label: str) -> tuple[int, int, str, int, str]:
-        unrefined, _, stage = label.partition(":")
-        stage, at, model = stage.partition("@")  # "pvnet:search@folder": the folder belongs to the label
-        unrefined += at + model
+        unrefined, stage = _split_stage(label)
         base = re.split(r"[/+@]", unrefined, maxsplit=1)[0]
         rank = order.index(base) if base in order else len(order)
         stage_rank = REFINEMENTS.index(stage) if stage in REFINEMENTS else (0 if not stage else len(REFINEMENTS))
@@ -41,11 +73,19 @@ def methods_in_order(df: pd.DataFrame) -> list[str]:
     return sorted(df["method"].unique(), key=key)
 
 
+def _legend(ax, count: int) -> None:
+    """The legend beside the axes when it would cover the lines (more than 6 entries), else inside."""
+    if count > 6:
+        ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize="small", borderaxespad=0.0)
+    elif count:
+        ax.legend(fontsize="small")
+
+
 def _savefig(fig, path: Path) -> None:
     import io
 
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})
+    fig.savefig(buf, format="png", dpi=110, metadata={"Software": None}, bbox_inches="tight")
     atomic_write_bytes(path, buf.getvalue())
 
 
@@ -55,15 +95,19 @@ def plot_occlusion(data: pd.DataFrame, protocol: str, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    methods = final_stages(methods_in_order(data))
     fig, ax = plt.subplots(figsize=(6, 4))
-    for m in methods_in_order(data):
+    for m in methods:
         d = data[data["method"] == m]
         ax.errorbar(d["bin"], d["value"], yerr=[d["value"] - d["ci_lo"], d["ci_hi"] - d["value"]], marker="o", capsize=3, label=m)
+    if "targets" in data.columns:  # each bin's size under its label: a bin of 3 targets says little
+        bins = data.drop_duplicates("bin")
+        ax.set_xticks(range(len(bins)), [f"{b}\n({n} target{'s' if n != 1 else ''})" for b, n in zip(bins["bin"], bins["targets"])])
     ax.set_xlabel("measured occlusion")
     ax.set_ylabel("ADD(-S) accuracy, %")
     ax.set_ylim(-2, 102)
     ax.set_title(f"{protocol}: accuracy against occlusion")
-    ax.legend()
+    _legend(ax, len(methods))
     fig.tight_layout()
     _savefig(fig, path)
     plt.close(fig)
@@ -75,15 +119,17 @@ def plot_curves(curves: dict, protocol: str, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    methods = final_stages(list(curves))
     fig, ax = plt.subplots(figsize=(6, 4))
-    for m, (fr, acc) in curves.items():
+    for m in methods:
+        fr, acc = curves[m]
         ax.plot(fr, 100 * acc, label=m)
     ax.axvline(0.1, color="grey", lw=0.8, ls="--")
     ax.set_xlabel("threshold, fraction of the diameter")
     ax.set_ylabel("ADD(-S) accuracy, %")
     ax.set_ylim(-2, 102)
     ax.set_title(f"{protocol}: accuracy-threshold curves")
-    ax.legend()
+    _legend(ax, len(methods))
     fig.tight_layout()
     _savefig(fig, path)
     plt.close(fig)

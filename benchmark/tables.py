@@ -513,12 +513,15 @@ def occlusion_table(df: pd.DataFrame, protocol: str) -> tuple[Table, pd.DataFram
         if s.empty:
             continue
         row = [b]
+        # the bin's test targets, each counted once whatever the number of methods and training seeds
+        targets = len(s.drop_duplicates([c for c in ("object", "scene_id", "im_id", "gt_id") if c in s.columns]))
         for m in methods:
             x = s[s["method"] == m]["add_pass"].to_numpy()
             cell = bootstrap_mean([x], _seed(protocol, "occ", m, b))
             row.append(cell.text())
-            long.append({"protocol": protocol, "bin": b, "method": m, "value": cell.value, "ci_lo": cell.lo, "ci_hi": cell.hi, "n": cell.n})
-        row.append(str(int(len(s) / max(1, len(methods)))))
+            long.append({"protocol": protocol, "bin": b, "method": m, "value": cell.value, "ci_lo": cell.lo,
+                         "ci_hi": cell.hi, "n": cell.n, "targets": targets})
+        row.append(str(targets))
         rows.append(row)
     t = Table(f"{protocol}-occlusion", f"{protocol}: ADD(-S) accuracy against measured occlusion, %", header, rows,
               ["targets binned by their measured occlusion (1 - visib_fract); 95% bootstrap CI."], long)
@@ -617,13 +620,13 @@ def build(results: pd.DataFrame, out: Path, protocol_refs: dict[str, str | None]
             p = out / "figures" / f"{protocol}-occlusion.png"
             plot_occlusion(occ_data, protocol, p)
             written.append(p)
-            index.append(f"![accuracy against occlusion](figures/{p.name})\n")
+            index.append(f"![accuracy against occlusion, each network at its last refinement stage](figures/{p.name})\n")
         auc, curves = auc_table(df, protocol)
         emit(auc)
         p = out / "figures" / f"{protocol}-curves.png"
         plot_curves(curves, protocol, p)
         written.append(p)
-        index.append(f"![accuracy-threshold curves](figures/{p.name})\n")
+        index.append(f"![accuracy-threshold curves, each network at its last refinement stage](figures/{p.name})\n")
         if results_dir is not None:
             p = out / "figures" / f"{protocol}-overlays.png"
             if overlay_grid(overlay_folders(results_dir, df[df["protocol"] == protocol], protocol), p):

@@ -227,3 +227,28 @@ def test_refined_rows_follow_their_network_and_a_model_note_is_said_once(tmp_pat
                        "cos-pvnet:search", "cos-pvnet/plain"]
     assert md.count(note) == 1
     assert f"_cos-pvnet and cos-pvnet/plain (and their refined rows): {note}._" in md
+
+
+def test_figures_show_each_network_at_its_last_stage_and_bins_count_targets_once(tmp_path):
+    from pvbench.benchmark.figures import final_stages
+    from pvbench.benchmark.tables import occlusion_table
+
+    labels = ["oracle", "pvnet", "pvnet:contour", "pvnet:joint", "pvnet:search", "pvnet-vc/plain", "pvnet-vc/plain:joint",
+              "cos-pvnet", "pvnet:search@other-folder", "pvnet:full", "pvnet:full:contour", "pvnet:first-verified:joint"]
+    assert final_stages(labels) == ["oracle", "pvnet:search", "pvnet-vc/plain:joint", "cos-pvnet",
+                                    "pvnet:search@other-folder", "pvnet:full:contour", "pvnet:first-verified:joint"]
+    # three training seeds of each method on the same targets, the oracle once: each target counted once
+    df = fake_results()
+    # a target's occlusion is the scene's, the same for every method (the fake draws it per row)
+    key = ["protocol", "object", "scene_id", "im_id", "gt_id"]
+    occ = df[df["method"] == "oracle"].set_index(key)["occlusion"]
+    df["occlusion"] = occ.reindex(pd.MultiIndex.from_frame(df[key])).to_numpy()
+    seeded = pd.concat([df[df["method"] != "oracle"].assign(train_seed=s) for s in (0, 1, 2)] + [df[df["method"] == "oracle"]],
+                       ignore_index=True)
+    table, data = occlusion_table(seeded, "lmo")
+    sub = df[(df["protocol"] == "lmo") & (df["method"] == "oracle")]
+    assert sum(int(r[-1]) for r in table.rows) == len(sub)
+    assert set(data["targets"]) <= {int(r[-1]) for r in table.rows}
+    write_results(tmp_path / "results.csv", seeded)
+    build(read_results(tmp_path / "results.csv"), tmp_path / "out", {"lm": "LINEMOD", "lmo": "LM-O"}, None)
+    assert (tmp_path / "out" / "figures" / "lmo-occlusion.png").stat().st_size > 1000
