@@ -194,6 +194,19 @@ def patch_size(rng: np.random.Generator, extent: float, grow: float) -> tuple[fl
     return size * np.sqrt(aspect), size / np.sqrt(aspect)
 
 
+def patch_size_for_need(rng: np.random.Generator, need: int, grow: float, shape: tuple[int, int]) -> tuple[float, float]:
+    """Width and height (px) of a patch that is to hide ``need`` pixels of a target that may fill the view
+    (``shape``: the image's height and width): its box holds 1.5 to 3 times ``need``, scaled by ``grow``, and
+    fits in the image with a margin, so that a shift can place it over the target without hiding too much.
+    A patch sized from the target's extent (:func:`patch_size`) is as large as the image for a target at
+    close range and then hides too much wherever it lies."""
+    area = need * rng.uniform(1.5, 3.0) * grow**2
+    aspect = rng.uniform(0.5, 2.0)
+    w, h = np.sqrt(area * aspect), np.sqrt(area / aspect)
+    scale = min(1.0, 0.9 * shape[1] / w, 0.9 * shape[0] / h)
+    return w * scale, h * scale
+
+
 def _pasted(patch: Patch, x: int, y: int, shape: tuple[int, int]) -> np.ndarray:
     sil = np.zeros(shape, bool)
     ri, ci, rp, cp = paste_region(patch.mask, x, y, shape)

@@ -112,7 +112,10 @@ class OccluderPlacer:
             grow = oc.grow_factor(1.3, attempt, need, t.visible)
             ctx = self._context(used)
             if kind == "patches":
-                patch = OCCLUDER_KINDS.get("patches").make(rng, ctx, *oc.patch_size(rng, aim.extent, grow))
+                # with truncation a target may fill the view: the patch is sized by what it must hide
+                size = (oc.patch_size_for_need(rng, need, grow, t.full.shape) if self.cfg.truncation > 0
+                        else oc.patch_size(rng, aim.extent, grow))
+                patch = OCCLUDER_KINDS.get("patches").make(rng, ctx, *size)
                 if oc.place_patch(rng, t, patch, need, aim, others, patches):
                     return True
                 continue

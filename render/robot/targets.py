@@ -21,6 +21,7 @@ from pvbench.geometry.camera import Camera
 from pvbench.geometry.rotations import axis_angle_to_matrix, random_rotation
 from pvbench.geometry.transforms import make_transform
 from pvbench.render import occlusion_control as oc
+from pvbench.render.labelling import pixels_beyond_border
 from pvbench.render.config import RenderConfig
 from pvbench.render.occlusion_control import Box
 from pvbench.render.robot import model as rm
@@ -148,6 +149,11 @@ class TargetLayout:
             X_w = view.to_world(X_c)
             h = X_w[:, 2] - water.hydro.water_level - water.waves.height(X_w[:, 0], X_w[:, 1], water.sim_time)
             want = float(rng.uniform(0.1, 0.7)) * t.occ
+            if self.cfg.truncation > 0:  # the border hides its share too: the water hides a part of the rest
+                T_c = view.T_w2c @ make_transform(t.R, t.pos)
+                n_in = int(m.sum())
+                border = 1.0 - n_in / (n_in + pixels_beyond_border(self.cam, self.models, t.obj_id, T_c, m))
+                want *= max(0.0, t.occ - border) / max(t.occ * (1.0 - border), 1e-9)
             shift = -float(np.quantile(h, want))
             # keep it afloat: at least a fifth of its height above the mean surface
             zs = (self.models.mesh(t.obj_id).vertices @ t.R.T)[:, 2] + t.pos[2]

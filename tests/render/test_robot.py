@@ -378,9 +378,10 @@ def test_unreachable_occlusion_is_an_error_and_nothing_is_damaged(tmp_path):
     assert tree_digest(existing) == digest
 
 
-@pytest.mark.parametrize("env", ["land", "underwater"])
+@pytest.mark.parametrize("env", ["land", "surface", "underwater"])
 def test_close_truncated_views_of_the_dock_module_keep_exact_labels(models, env):
-    """--truncation: the recovery module close up, partly outside the image; BOP's accounting of the border."""
+    """--truncation: the recovery module close up, partly outside the image; BOP's accounting of the border
+    (on the surface the water and the border together stay within the request)."""
     from pvbench.dataset.models import open_models
     from pvbench.render.scenes import make_scene
 
@@ -391,7 +392,7 @@ def test_close_truncated_views_of_the_dock_module_keep_exact_labels(models, env)
     assert "truncation" not in robot_config(env).identity()  # older configs keep their hash
     scene = make_scene(cfg, dock)
     try:
-        samples = [scene.render("train", i) for i in range(6)]
+        samples = [scene.render("train", i) for i in range(12)]
     finally:
         scene.close()
     beyond = []
@@ -407,3 +408,44 @@ def test_close_truncated_views_of_the_dock_module_keep_exact_labels(models, env)
             occ = 1 - s.masks_visib[gt_id].sum() / t.px_count_all
             assert abs(occ - t.occlusion_requested) <= cfg.tolerance + 1e-9
     assert max(beyond) > 0.1, f"no view was truncated: {beyond}"
+
+
+def test_a_patch_for_a_target_that_fills_the_view_is_sized_by_what_it_must_hide():
+    """Close up, a patch as wide as the target is as large as the image and hides too much wherever it lies."""
+    import numpy as np
+
+    from pvbench.render import occlusion_control as oc
+
+    rng = np.random.default_rng(0)
+    for need in (500, 5_000, 40_000, 400_000):
+        for grow in (1.0, 1.3, 2.2):
+            w, h = oc.patch_size_for_need(rng, need, grow, (480, 640))
+            assert w <= 0.9 * 640 + 1e-6 and h <= 0.9 * 480 + 1e-6
+            if 3.0 * need * grow**2 < 0.25 * 480 * 640:  # not capped by the image: 1.5 to 3 times the need
+                assert 1.5 * need * grow**2 - 1e-6 <= w * h <= 3.0 * need * grow**2 + 1e-6
+
+
+@pytest.mark.parametrize("env,seed,indices", [("land", 17, [69]), ("surface", 18, list(range(12)))])
+def test_the_docking_studys_close_views_render_at_full_size(models, env, seed, indices):
+    """The close views of scripts/dock_models.sh (the module 0.4-1 m away, up to 0.7 outside the 640x480
+    image, occlusion 0-0.8). On land, image 69 of seed 17 failed in all its 40 draws when a patch was as
+    wide as the module (as large as the image, it hid too much wherever it lay); on the surface, image 10 of
+    seed 18 failed when the water's draught was drawn from the request alone, the border hiding its own
+    share on top."""
+    from pvbench.cli import build_parser
+    from pvbench.commands.render import build_config
+    from pvbench.dataset.models import open_models
+    from pvbench.render.scenes import make_scene
+
+    argv = ["render", "--scene", "robot", "--env", env, "--models", "dock", "--objects", "dock", "--occlusion", "0:0.8",
+            "--distance", "0.4:1.0", "--truncation", "0.7", "--seed", str(seed), "--out", "unused"]
+    cfg = build_config(build_parser(argv).parse_args(argv))  # the script's settings, as its command gives them
+    scene = make_scene(cfg, open_models("dock"))
+    try:
+        samples = [scene.render("train", i) for i in indices]
+    finally:
+        scene.close()
+    for s in samples:
+        for gt_id, t in enumerate(s.label.targets):
+            occ = 1 - s.masks_visib[gt_id].sum() / t.px_count_all
+            assert abs(occ - t.occlusion_requested) <= cfg.tolerance + 1e-9
