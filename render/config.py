@@ -23,6 +23,11 @@ from pvbench.render.tabletop import REVISION as TABLETOP_REVISION
 #: older folder is not extended with images of another kind. 2: the primitives
 #: show their vertex-colour patterns under their tint (they rendered plain white).
 RENDER_REVISION = 2
+#: The robot scene's revision of truncated close views (``truncation`` > 0), in their configs' identity only,
+#: so that a folder of such views is not extended with images of another kind. 2: a 2D patch is sized by the
+#: pixels it must hide and the draught on the surface leaves the border its share (both from the target's
+#: extent and the request alone before).
+TRUNCATION_REVISION = 2
 
 #: Split names and their index in the per-image seed.
 SPLITS = {"train": 0, "test": 1, "val": 2}
@@ -157,6 +162,8 @@ class RenderConfig:
             del d["antialias"]
         if not d["truncation"]:  # likewise: configs from before the field keep their hash
             del d["truncation"]
+        elif self.scene == "robot":
+            d["truncation_revision"] = TRUNCATION_REVISION
         if self.effects:
             d["effects"] = list(self.effects)
         else:

@@ -389,6 +389,7 @@ def test_close_truncated_views_of_the_dock_module_keep_exact_labels(models, env)
     cfg = RenderConfig(objects=("dock",), scene="robot", env=env, camera=SMALL, distance=(0.3, 0.8),
                        occlusion=OcclusionSpec(0.0, 0.8), truncation=0.6, models="dock", seed=3)
     assert cfg.identity()["truncation"] == 0.6
+    assert cfg.identity()["truncation_revision"] == 2  # patches sized by the need, the draught leaving the border its share
     assert "truncation" not in robot_config(env).identity()  # older configs keep their hash
     scene = make_scene(cfg, dock)
     try:
