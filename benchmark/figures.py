@@ -33,21 +33,23 @@ def _split_stage(label: str) -> tuple[str, str]:
     return ":".join(kept) + at + folder, stages[0] if stages else ""
 
 
+def _stage_rank(stage: str) -> int:
+    """The order of a refinement stage (``""``: PnP's poses, first)."""
+    from pvbench.pvnet.contour import REFINEMENTS
+
+    return REFINEMENTS.index(stage) if stage in REFINEMENTS else (0 if not stage else len(REFINEMENTS))
+
+
 def final_stages(labels) -> list[str]:
     """Of ``labels`` (in their order), each network's last refinement stage only: ``pvnet``,
     ``pvnet:contour``, ``pvnet:joint``, ``pvnet:search`` -> ``pvnet:search``. The figures compare
     networks at the pose they end with; every stage stays in the tables."""
-    from pvbench.pvnet.contour import REFINEMENTS
-
-    def rank(stage: str) -> int:
-        return REFINEMENTS.index(stage) if stage in REFINEMENTS else (0 if not stage else len(REFINEMENTS))
-
-    best: dict[str, str] = {}
+    best: dict[str, tuple[int, str]] = {}
     for label in labels:
         unrefined, stage = _split_stage(label)
-        if unrefined not in best or rank(stage) > rank(_split_stage(best[unrefined])[1]):
-            best[unrefined] = label
-    keep = set(best.values())
+        if unrefined not in best or _stage_rank(stage) > best[unrefined][0]:
+            best[unrefined] = (_stage_rank(stage), label)
+    keep = {label for _, label in best.values()}
     return [m for m in labels if m in keep]
 
 
@@ -59,7 +61,6 @@ def methods_in_order(df: pd.DataFrame) -> list[str]:
     import re
 
     from pvbench.benchmark.tables import method_order
-    from pvbench.pvnet.contour import REFINEMENTS
 
     order = method_order()
 
@@ -67,8 +68,7 @@ def methods_in_order(df: pd.DataFrame) -> list[str]:
         unrefined, stage = _split_stage(label)
         base = re.split(r"[/+@]", unrefined, maxsplit=1)[0]
         rank = order.index(base) if base in order else len(order)
-        stage_rank = REFINEMENTS.index(stage) if stage in REFINEMENTS else (0 if not stage else len(REFINEMENTS))
-        return (rank, 0 if unrefined == base else 1, unrefined, stage_rank, stage)
+        return (rank, 0 if unrefined == base else 1, unrefined, _stage_rank(stage), stage)
 
     return sorted(df["method"].unique(), key=key)
 

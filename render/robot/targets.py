@@ -148,12 +148,12 @@ class TargetLayout:
             X_c = np.stack([(us - K[0, 2]) / K[0, 0] * z, (vs - K[1, 2]) / K[1, 1] * z, z], axis=1)
             X_w = view.to_world(X_c)
             h = X_w[:, 2] - water.hydro.water_level - water.waves.height(X_w[:, 0], X_w[:, 1], water.sim_time)
-            want = float(rng.uniform(0.1, 0.7)) * t.occ
-            if self.cfg.truncation > 0:  # the border hides its share too: the water hides a part of the rest
-                T_c = view.T_w2c @ make_transform(t.R, t.pos)
-                n_in = int(m.sum())
-                border = 1.0 - n_in / (n_in + pixels_beyond_border(self.cam, self.models, t.obj_id, T_c, m))
-                want *= max(0.0, t.occ - border) / max(t.occ * (1.0 - border), 1e-9)
+            # the water hides a drawn part of what the border leaves of the request (the border's share is
+            # 0 unless --truncation lets the target cross it; then the factor below is exactly 1)
+            n_in = int(m.sum())
+            beyond = pixels_beyond_border(self.cam, self.models, t.obj_id, view.T_w2c @ make_transform(t.R, t.pos), m)
+            border = beyond / (n_in + beyond)
+            want = float(rng.uniform(0.1, 0.7)) * max(0.0, t.occ - border) / (1.0 - border)
             shift = -float(np.quantile(h, want))
             # keep it afloat: at least a fifth of its height above the mean surface
             zs = (self.models.mesh(t.obj_id).vertices @ t.R.T)[:, 2] + t.pos[2]
