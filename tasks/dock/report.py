@@ -86,32 +86,62 @@ def success_table(summary: pd.DataFrame) -> Table:
                  summary.to_dict("records"))
 
 
+def _short_name(estimator: str) -> str:
+    """A plot label: a model's variant (``pvnet-vc:pvnet-vc-dock-cpu`` -> ``pvnet-vc``), else the label."""
+    return estimator.split(":", 1)[0] if ":" in estimator else estimator
+
+
 def plot_success_against_add(summary: pd.DataFrame, path: Path) -> None:
-    """Success rate (with its interval) against the estimator's median ADD error, one series per environment."""
+    """Success rate (with its interval) against the estimator's median ADD error, a panel per environment.
+
+    ``truth`` and its ``truth+noise`` levels are drawn as one line (how much error docking tolerates); every
+    other estimator as a labelled point. The ADD axis is linear up to 0.05 diameters and logarithmic beyond,
+    so that an estimator whose median error is many diameters does not squeeze the others against zero."""
     import matplotlib
 
     matplotlib.use("Agg")
     import io
 
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FixedLocator, FuncFormatter
 
-    fig, ax = plt.subplots(figsize=(5.5, 3.6))
-    for env, g in summary.groupby("env", sort=False):
-        g = g[np.isfinite(g["median_add_error"])].sort_values("median_add_error")
-        if g.empty:
-            continue
+    envs = [env for env, g in summary.groupby("env", sort=False) if np.isfinite(g["median_add_error"]).any()]
+    fig, axes = plt.subplots(1, max(len(envs), 1), figsize=(3.4 * max(len(envs), 1), 3.6), sharey=True,
+                             squeeze=False)
+    axes = axes[0]
+    finite = summary["median_add_error"][np.isfinite(summary["median_add_error"])]
+    top = max(float(finite.max()) if len(finite) else 0.5, 0.5)
+    ticks = [t for t in (0, 0.1, 0.2, 0.5, 1, 2, 5, 10, 20, 50, 100, 1000, 10000) if t <= top * 1.5]
+    for ax, env in zip(axes, envs):
+        g = summary[(summary["env"] == env) & np.isfinite(summary["median_add_error"])]
         y = g["success_rate"].to_numpy()
         # clipped: at 0 or n successes the Wilson bound equals the rate up to rounding
         err = np.clip(np.vstack([y - g["ci_low"].to_numpy(), g["ci_high"].to_numpy() - y]), 0.0, None)
-        ax.errorbar(g["median_add_error"], 100 * y, yerr=100 * err, marker="o", capsize=3, label=env)
-        for x, yy, name in zip(g["median_add_error"], y, g["estimator"]):
-            ax.annotate(str(name), (x, 100 * yy), textcoords="offset points", xytext=(4, 4), fontsize=7)
-    ax.axvline(0.1, color="grey", lw=0.8, ls="--")
-    ax.set_xlabel("estimator's median ADD error / diameter (0.1: the ADD(-S) threshold)")
-    ax.set_ylabel("docking success %")
-    ax.set_ylim(-5, 105)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+        noise = g["estimator"].str.match(r"^truth(\+noise.*)?$").to_numpy()
+        order = np.argsort(g["median_add_error"].to_numpy()[noise], kind="stable")
+        if noise.any():
+            ax.errorbar(g["median_add_error"].to_numpy()[noise][order], 100 * y[noise][order],
+                        yerr=100 * err[:, noise][:, order], marker="o", ms=4, capsize=3, color="grey",
+                        label="truth + pose noise")
+        others = np.flatnonzero(~noise)
+        for j, i in enumerate(others):
+            x, yy, name = g["median_add_error"].iloc[i], y[i], _short_name(str(g["estimator"].iloc[i]))
+            ax.errorbar([x], [100 * yy], yerr=100 * err[:, i:i + 1], marker="s", ms=5, capsize=3, ls="none")
+            ax.annotate(name, (x, 100 * yy), textcoords="offset points", xytext=(5, 2 + 9 * (j % 3)), fontsize=7)
+        ax.axvline(0.1, color="grey", lw=0.8, ls="--")
+        ax.set_xscale("symlog", linthresh=0.05, linscale=1.0)
+        ax.set_xlim(-0.005, top * 1.5)
+        ax.xaxis.set_major_locator(FixedLocator(ticks))
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.xaxis.set_minor_locator(FixedLocator([]))
+        ax.tick_params(axis="x", labelsize=7)
+        ax.set_title(env, fontsize=9)
+        ax.set_ylim(-5, 105)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("docking success %")
+    if axes[0].get_legend_handles_labels()[0]:
+        axes[0].legend(fontsize=7, loc="upper right")
+    fig.supxlabel("estimator's median ADD error / diameter (dashed: 0.1, the ADD(-S) threshold)", fontsize=8)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})
