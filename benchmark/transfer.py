@@ -86,7 +86,7 @@ def transfer_rows(frames: dict[str, pd.DataFrame], method: str = "pvnet", baseli
     return rows
 
 
-def markdown(rows: list[dict], baseline: str = "plain") -> str:
+def markdown(rows: list[dict], baseline: str = "plain", method: str = "pvnet") -> str:
     protocols = list(rows[0]["cells"]) if rows else []
     head = ["arm", *(f"{p} 2D proj. %" for p in protocols), "robot / lm", f"lm vs {baseline} (points, p)", "goal"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -101,7 +101,8 @@ def markdown(rows: list[dict], baseline: str = "plain") -> str:
     lines.append("")
     lines.append(f"2D projection: reprojection error of the model's points under 5 px; robot / lm: each robot "
                  f"protocol's rate over the arm's own `lm` rate (goal: at least {WITHIN:.1f} on every one, and "
-                 f"`lm` no lower than the {baseline} arm's on the same targets).")
+                 f"`lm` no lower than the {baseline} arm's on the same targets); poses: the `{method}` rows of each "
+                 f"arm's results.")
     return "\n".join(lines) + "\n"
 
 
@@ -119,7 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m pvbench.benchmark.transfer", description=__doc__.split("\n\n")[0])
     p.add_argument("root", type=Path, help="the study's folder (scripts/transfer_study.sh's ROOT)")
     p.add_argument("arms", nargs="+", help="arm names, sub-folders of ROOT")
-    p.add_argument("--method", default="pvnet")
+    p.add_argument("--method", default="pvnet",
+                   help="the results' method whose poses are scored (pvnet: PnP's, the default; pvnet:search: "
+                        "the rotation search's)")
     p.add_argument("--baseline", default="plain")
     p.add_argument("--csv", type=Path, help="also write the cells as CSV")
     args = p.parse_args(argv)
@@ -128,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     except PvbenchError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    sys.stdout.write(markdown(rows, args.baseline))
+    sys.stdout.write(markdown(rows, args.baseline, args.method))
     if args.csv:
         to_csv(rows, args.csv)
     return 0

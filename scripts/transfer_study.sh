@@ -5,6 +5,10 @@
 # (python -m pvbench.benchmark.transfer): per arm and protocol the 2D-projection rate, the robot
 # protocols relative to the arm's own `lm` rate, and `lm` against the plain arm's.
 #
+# Each arm's poses are the recipe's: for the `cpu` profile the rotation search after PnP (REFINE=search,
+# rows 'pvnet:search'; the table is built from them), as in scripts/benchmark_cpu.sh; PnP's own poses are
+# scored beside them (rows 'pvnet'). REFINE=none scores PnP's poses only (the table then reads them).
+#
 # Arms (the floating layout unless named):
 #   plain           the object scene's defaults
 #   randomised      --randomise: every randomisation
@@ -33,6 +37,8 @@ PROFILE=${PROFILE:-cpu}
 COUNT=${COUNT:-1600}
 TEST_COUNT=${TEST_COUNT:-60}
 ROOT=${ROOT:-workspace/transfer}
+if [ "$PROFILE" = cpu ]; then REFINE=${REFINE:-search}; else REFINE=${REFINE:-none}; fi
+METHOD=pvnet; [ "$REFINE" != none ] && METHOD="pvnet:$REFINE"
 
 arm_flags() {
   case "$1" in
@@ -77,9 +83,9 @@ for arm in ${ARMS//,/ }; do
   fi
   echo "== $(date -u +%T) $arm: evaluate on every protocol"
   PVBENCH_WORKSPACE=$ws "$PV" evaluate --objects "$OBJECT" --models "pvnet-$OBJECT-$PROFILE" --count "$TEST_COUNT" \
-    --no-oracle --workers 2
+    --no-oracle --workers 2 --refine "$REFINE"
   PVBENCH_WORKSPACE=$ws "$PV" tables --quiet
 done
 echo "== $(date -u +%T) the table: $ROOT/transfer.md, $ROOT/transfer.csv"
 # shellcheck disable=SC2086
-"$PY" -m pvbench.benchmark.transfer "$ROOT" ${ARMS//,/ } --csv "$ROOT/transfer.csv" | tee "$ROOT/transfer.md"
+"$PY" -m pvbench.benchmark.transfer "$ROOT" ${ARMS//,/ } --method "$METHOD" --csv "$ROOT/transfer.csv" | tee "$ROOT/transfer.md"

@@ -68,8 +68,10 @@ def appearance(rgb, mask, K, R, t, P, col):
         return float("nan"), float("nan"), int(use.sum())
     a, b = model_c[use], rgb[use].astype(np.float64) / 255
     bright = (a.sum(1) > 0.3) & (b.sum(1) > 0.3)
-    chroma = float(np.abs(a[bright, :2] / a[bright].sum(1, keepdims=True)
-                          - b[bright, :2] / b[bright].sum(1, keepdims=True)).sum(1).mean()) if bright.sum() else float("nan")
+    chroma = float("nan")
+    if bright.sum():
+        chroma = float(np.abs(a[bright, :2] / a[bright].sum(1, keepdims=True)
+                              - b[bright, :2] / b[bright].sum(1, keepdims=True)).sum(1).mean())
     ga, gb = a.mean(1), b.mean(1)
     grey = float(1 - np.corrcoef(ga, gb)[0, 1]) if ga.std() > 1e-6 and gb.std() > 1e-6 else 1.0
     return chroma, grey, int(use.sum())
@@ -126,7 +128,8 @@ def pick(cands, a, b, c, d, suffix=""):
     return min(cands, key=s)
 
 
-print(f"{'chroma_w':>9} {'grey_w':>7} " + " ".join(f"{p:>16}" for p in protocols.split(",")) + "   (predicted mask | true mask)")
+print(f"{'chroma_w':>9} {'grey_w':>7} " + " ".join(f"{p:>16}" for p in protocols.split(","))
+      + "   (predicted mask | true mask)")
 for c in (0.0, 0.1, 0.3, 1.0, 3.0):
     for d in (0.0, 0.03, 0.1, 0.3):
         cells = []
