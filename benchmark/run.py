@@ -220,6 +220,7 @@ def evaluate_protocols(
     also_filters: Sequence[str] = ("plain",),
     executor: str = "local",
     ray_address: str | None = None,
+    resume: bool = False,
 ) -> EvaluationSummary:
     """Score the trained models (and the oracle) on the protocols; write the results.
 
@@ -268,6 +269,12 @@ def evaluate_protocols(
             each protocol and object as one Ray task (on the cluster at
             ``ray_address``, or a local instance with ``workers`` CPUs); the
             results file is the same as a local run's (timings aside).
+        resume: take the rows of every unit (one model, or the oracle, on one
+            protocol and object) that an interrupted run with the same
+            settings, test sets and model files finished, instead of scoring
+            it again. Each unit's rows wait in ``out/partial/`` from the moment
+            it finishes until a run writes the results file
+            (:data:`PARTIAL_DIR`).
 
     Raises:
         PvbenchError: bad names or numbers, no model, nothing to evaluate.
@@ -313,22 +320,44 @@ def evaluate_protocols(
 
     if refine not in REFINEMENTS:
         raise PvbenchError(f"--refine must be one of {', '.join(REFINEMENTS)}, got {refine!r}")
-    kw = dict(oracle=oracle, count=count, out=out, device=device, overlays=overlays, filters=filters, pipeline=pipeline,
+    kw = dict(count=count, out=out, device=device, overlays=overlays, filters=filters, pipeline=pipeline,
               first_pass_mask=first_pass_mask, refine=refine)
+    units = _units(jobs, oracle)
+    partial = out / PARTIAL_DIR
+    saves = [partial / _unit_file(job, model, kw) for job, model in units]
+    per_unit: dict[int, list[dict]] = {}
+    notes: list[str] = []
+    if resume:
+        for i, path in enumerate(saves):
+            rows_i = _read_unit(path, notes)
+            if rows_i is not None:
+                per_unit[i] = rows_i
+        if per_unit:
+            notes.append(f"resumed: {len(per_unit)} of {len(units)} units (a model or the oracle on one protocol and "
+                         f"object) from an interrupted run ({partial})")
+    todo = [i for i in range(len(units)) if i not in per_unit]
     if executor == "ray":
-        all_rows = _run_jobs_on_ray(jobs, ray_address, workers, **kw)
+        per_unit.update(zip(todo, _run_units_on_ray([units[i] for i in todo], [saves[i] for i in todo], ray_address,
+                                                    workers, **kw)))
     else:
-        for job in jobs:
-            all_rows += _run_job(job, None, **kw)
+        for i in todo:
+            job, model = units[i]
+            per_unit[i] = _run_job(job, model, oracle=model is None, save_to=saves[i], **kw)
+    for i in range(len(units)):
+        all_rows += per_unit[i]
     if not all_rows:
         raise PvbenchError("nothing was evaluated: " + ("; ".join(skipped) or "no protocol applies to the trained objects"))
     rows = pd.DataFrame(all_rows)
-    notes: list[str] = []
     path = out / workspace.results_file(root).name
     merged = _merge(path, rows, notes)
     write_results(path, merged)
     splits = {p.name: p.bop_split for p in selected if p.is_real}
     bop_files = write_bop19(merged, out, splits, where=path)
+    if partial.is_dir():  # the results file holds this run's units now; an older interrupted run's are void
+        for f in partial.glob("*.pkl"):
+            f.unlink()
+        if not any(partial.iterdir()):
+            partial.rmdir()
     return EvaluationSummary(rows, path, bop_files, skipped, notes)
 
 
@@ -379,10 +408,91 @@ def _protocol_jobs(protocol: Protocol, objects: list[str], models: list[_Model],
     return jobs
 
 
+#: the results folder's sub-folder where each finished unit's rows wait for the results file (``resume``)
+PARTIAL_DIR = "partial"
+
+
+def _units(jobs: list[_Job], oracle: bool) -> list[tuple[_Job, tuple[str, str, Path] | None]]:
+    """The run's units, in the order of its rows: per job each model, then the oracle (``model`` None)."""
+    units: list[tuple[_Job, tuple[str, str, Path] | None]] = []
+    for job in jobs:
+        units += [(job, m) for m in job.models]
+        if oracle:
+            units.append((dataclasses.replace(job, models=()), None))
+    return units
+
+
+def _stamps(paths) -> list:
+    """``[name, sha1 of its bytes]`` of each existing file, ``[name, size, mtime_ns]`` for a checkpoint (``.pt``):
+    what tells a changed file from the one scored. (Contents for the labels and manifests, which a render of a
+    complete set rewrites unchanged; the file's stamp for a checkpoint, which nothing rewrites.)"""
+    import hashlib
+
+    out = []
+    for f in sorted(Path(p) for p in paths):
+        if not f.is_file():
+            continue
+        if f.suffix == ".pt":
+            st = f.stat()
+            out.append([str(f), st.st_size, st.st_mtime_ns])
+        else:
+            out.append([str(f), hashlib.sha1(f.read_bytes()).hexdigest()])
+    return out
+
+
+def _unit_file(job: _Job, model: tuple[str, str, Path] | None, kw: dict) -> str:
+    """The file name of a unit's saved rows: its names, and a hash of everything its rows depend on (the
+    version, the test set's files, the model's files, the settings), so that only the same unit resumes."""
+    import hashlib
+    import json
+
+    from pvbench import __version__
+
+    root = Path(job.data_root)
+    data = _stamps([root / "pvbench_manifest.json", *(root / job.data_split).glob("*/scene_gt.json")])
+    identity = {
+        "pvbench": __version__, "protocol": job.protocol, "reference": job.reference, "data_root": str(root.resolve()),
+        "split": job.data_split, "obj_id": job.obj_id, "data": data,
+        "model": None if model is None else [model[0], model[1], str(Path(model[2]).resolve()),
+                                             _stamps([*Path(model[2]).glob("*.json"), *Path(model[2]).glob("*.pt")])],
+        "settings": {k: kw[k] for k in ("count", "device", "overlays", "filters", "pipeline", "first_pass_mask",
+                                        "refine")},
+    }
+    key = hashlib.sha1(json.dumps(identity, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return f"{job.protocol}-obj{job.obj_id}-{'oracle' if model is None else model[1]}-{key}.pkl"
+
+
+def _save_unit(path: Path, rows: list[dict]) -> None:
+    import pickle
+
+    from pvbench.dataset.atomic import atomic_write_bytes
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, pickle.dumps({"format": 1, "rows": rows}, protocol=4))
+
+
+def _read_unit(path: Path, notes: list[str]) -> list[dict] | None:
+    """A saved unit's rows, or None (no file; an unreadable one is scored again, with a note)."""
+    import pickle
+
+    if not path.is_file():
+        return None
+    try:
+        saved = pickle.loads(path.read_bytes())
+        if not (isinstance(saved, dict) and saved.get("format") == 1 and isinstance(saved.get("rows"), list)):
+            raise ValueError("not a unit's rows")
+    except Exception as exc:  # noqa: BLE001 - any damage means: score the unit again
+        notes.append(f"{path}: unreadable ({exc}); scored again")
+        return None
+    return saved["rows"]
+
+
 def _run_job(job: _Job, model: tuple[str, str, Path] | None, *, oracle: bool, count: int | None, out: Path,
              device: str | None, overlays: int, filters: tuple[str | None, tuple[str, ...]], pipeline: str,
-             first_pass_mask: str = "all", refine: str = "none", progress: bool = True) -> list[dict]:
-    """The rows of ``job``: every one of its models (``model`` None) or that one model, and the oracle if asked."""
+             first_pass_mask: str = "all", refine: str = "none", progress: bool = True,
+             save_to: Path | None = None) -> list[dict]:
+    """The rows of ``job``: every one of its models (``model`` None) or that one model, and the oracle if asked;
+    also saved to ``save_to`` when given (a unit that an interrupted run can resume)."""
     from pvbench.benchmark.evaluate import evaluate
     from pvbench.dataset.reader import BopDataset
 
@@ -391,29 +501,27 @@ def _run_job(job: _Job, model: tuple[str, str, Path] | None, *, oracle: bool, co
     predictors = [(variant, name, p) for variant, name, folder in chosen
                   for p in _predictors(folder, device, *filters, pipeline=pipeline, first_pass_mask=first_pass_mask,
                                        refine=refine)]
-    return evaluate(data, job.obj_id, job.protocol, predictors, oracle=oracle, count=count, results_dir=out,
+    rows = evaluate(data, job.obj_id, job.protocol, predictors, oracle=oracle, count=count, results_dir=out,
                     overlays=overlays, reference=job.reference, progress=progress)
+    if save_to is not None:
+        _save_unit(save_to, rows)
+    return rows
 
 
-def _run_jobs_on_ray(jobs: list[_Job], address: str | None, cpus: int, **kw) -> list[dict]:
-    """Every (job, model) pair and each job's oracle as a Ray task; the rows in the local run's order.
+def _run_units_on_ray(units: list[tuple[_Job, tuple[str, str, Path] | None]], saves: list[Path],
+                      address: str | None, cpus: int, **kw) -> list[list[dict]]:
+    """Every unit (a model, or the oracle with ``model`` None, on one job) as a Ray task; each unit's rows, in
+    the order of ``units``.
 
     The tasks read the test sets and models from their paths and write their
-    overlays into the results folder, so every node must see the workspace (one
-    machine, or a shared filesystem); the results file is written by the caller.
+    overlays and saved rows into the results folder, so every node must see the
+    workspace (one machine, or a shared filesystem); the results file is written
+    by the caller.
     """
     from pvbench.ray_support import result, session
 
     with session(address, cpus) as ray:
         task = ray.remote(num_cpus=1, max_retries=3)(_run_job)
-        refs = []
-        for job in jobs:  # per job: each model, then the oracle, as the local run orders them
-            per = [task.remote(job, m, **{**kw, "oracle": False}, progress=False) for m in job.models]
-            if kw["oracle"]:
-                per.append(task.remote(dataclasses.replace(job, models=()), None, **kw, progress=False))
-            refs.append(per)
-        rows: list[dict] = []
-        for per_job in refs:
-            for ref in per_job:
-                rows += result(ray, ref, "a Ray evaluation task")
-        return rows
+        refs = [task.remote(job, model, **kw, oracle=model is None, progress=False, save_to=save)
+                for (job, model), save in zip(units, saves)]
+        return [result(ray, ref, "a Ray evaluation task") for ref in refs]

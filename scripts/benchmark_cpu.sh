@@ -25,7 +25,8 @@
 # pairs at once, as the pose refinement is single-threaded), else in this process (EVAL_EXECUTOR=local).
 #
 # Parts are object:seed; the default is the seeds 0, 1, 2 of duck and seed 0 of cat.
-# A finished model is skipped and an interrupted one resumed (--resume), so
+# A finished model is skipped and an interrupted one resumed (--resume), and an
+# interrupted evaluation keeps the units it finished (evaluate --resume), so
 # re-running a command continues it; a model folder trained with other
 # settings stops the run with the differences named (delete it to retrain).
 set -euo pipefail
@@ -95,7 +96,7 @@ for part in ${PARTS//,/ }; do
   for v in ${VARIANTS//,/ }; do names="$names${names:+,}$v-$obj-$PROFILE$sfx"; done
   oracle=()
   [ "$VARIANTS" != "$ALL_VARIANTS" ] && oracle=(--no-oracle)  # a partial re-score keeps the oracle's rows
-  "$PV" evaluate --objects "$obj" --models "$names" --count "$TEST_COUNT" --rerender --refine "$REFINE" "${oracle[@]}" \
+  "$PV" evaluate --objects "$obj" --models "$names" --count "$TEST_COUNT" --rerender --refine "$REFINE" "${oracle[@]}" --resume \
     --executor "$EVAL_EXECUTOR" --workers "$EVAL_WORKERS"
   "$PV" tables --quiet --headline "$HEADLINE"
   log "$part done"

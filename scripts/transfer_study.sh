@@ -22,7 +22,8 @@
 #   DATA_PLAIN=workspace/cpu-benchmark/datasets/duck-train ARMS=plain,no-backdrop STEPS=1200 bash scripts/transfer_study.sh
 #   PROFILE=tiny COUNT=16 TEST_COUNT=2 STEPS=20 ARMS=plain,no-effects ROOT=/tmp/t bash scripts/transfer_study.sh   # smoke run
 #
-# Resumable: a complete training set is kept, a finished model skipped, an interrupted one resumed, and
+# Resumable: a complete training set is kept, a finished model skipped, an interrupted one resumed, an
+# interrupted evaluation continues with the units it finished (evaluate --resume), and
 # an arm already scored is not scored again (delete its results/ to re-score it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -83,7 +84,7 @@ for arm in ${ARMS//,/ }; do
   fi
   echo "== $(date -u +%T) $arm: evaluate on every protocol"
   PVBENCH_WORKSPACE=$ws "$PV" evaluate --objects "$OBJECT" --models "pvnet-$OBJECT-$PROFILE" --count "$TEST_COUNT" \
-    --no-oracle --workers 2 --refine "$REFINE"
+    --no-oracle --workers 2 --refine "$REFINE" --resume
   PVBENCH_WORKSPACE=$ws "$PV" tables --quiet
 done
 echo "== $(date -u +%T) the table: $ROOT/transfer.md, $ROOT/transfer.csv"

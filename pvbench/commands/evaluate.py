@@ -77,6 +77,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--also-filters", default="plain", metavar="FILTERS",
                         help="ablation rows: also score each model with these filters where they differ from "
                              "its own (default: plain, e.g. pvnet-vc/plain; 'none' for no ablation rows)")
+    parser.add_argument("--resume", action="store_true",
+                        help="take the rows of every unit (one model or the oracle on one protocol and object) "
+                             "that an interrupted run of the same command finished, instead of scoring it again; "
+                             "each finished unit waits in RESULTS/partial/ until a run writes the results file")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -92,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
         rerender=args.rerender, pixel_filter=args.pixel_filter, pipeline=args.pipeline,
         first_pass_mask=args.first_pass_mask, refine=args.refine,
         also_filters=() if args.also_filters.strip().lower() == "none" else _names(args.also_filters) or (),
-        executor=args.executor, ray_address=args.ray_address,
+        executor=args.executor, ray_address=args.ray_address, resume=args.resume,
     )
     print(summary.report())
     return 0
