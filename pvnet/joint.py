@@ -113,17 +113,25 @@ class JointFit:
         return out
 
 
-def surface_points(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
-    """``(n, 3)`` points spread over the mesh's surface (area-weighted, seeded), and its vertices."""
-    V = np.asarray(vertices, np.float64)
-    F = np.asarray(faces, np.int64)
-    tri = V[F]
+def surface_samples(vertices: np.ndarray, faces: np.ndarray, n: int,
+                    seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``n`` seeded samples spread over the mesh's surface (area-weighted): each one's face index and its
+    barycentric coordinates ``u``, ``v`` along the face's second and third vertex (``u + v <= 1``)."""
+    tri = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     rng = np.random.default_rng(seed)
-    pick = rng.choice(len(F), size=n, p=area / area.sum())
+    pick = rng.choice(len(tri), size=n, p=area / area.sum())
     u, v = rng.random(n), rng.random(n)
     flip = u + v > 1
     u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    return pick, u, v
+
+
+def surface_points(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """``(n, 3)`` points spread over the mesh's surface (:func:`surface_samples`), and its vertices."""
+    V = np.asarray(vertices, np.float64)
+    tri = V[np.asarray(faces, np.int64)]
+    pick, u, v = surface_samples(V, faces, n, seed)
     P = tri[pick, 0] + u[:, None] * (tri[pick, 1] - tri[pick, 0]) + v[:, None] * (tri[pick, 2] - tri[pick, 0])
     return np.concatenate([V, P])
 

@@ -30,16 +30,12 @@ model, root, obj, protocols, count, out = sys.argv[1:7]
 
 def colour_points(vertices, faces, colors, n, seed=0):
     """(n, 3) points over the surface (area-weighted) and their interpolated vertex colours (0-1)."""
+    from pvbench.pvnet.joint import surface_samples
+
     V, F, C = np.asarray(vertices, np.float64), np.asarray(faces, np.int64), np.asarray(colors, np.float64) / 255
-    tri = V[F]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    rng = np.random.default_rng(seed)
-    pick = rng.choice(len(F), size=n, p=area / area.sum())
-    u, v = rng.random(n), rng.random(n)
-    flip = u + v > 1
-    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    pick, u, v = surface_samples(V, F, n, seed)
     w = np.stack([1 - u - v, u, v], 1)
-    P = np.einsum("nk,nkd->nd", w, tri[pick])
+    P = np.einsum("nk,nkd->nd", w, V[F[pick]])
     col = np.einsum("nk,nkd->nd", w, C[F[pick]])
     return P, col
 
