@@ -141,14 +141,22 @@ def _outline(mask: np.ndarray) -> np.ndarray:
     return (m > 0) & (inner == 0)
 
 
+def _clamp(a: np.ndarray, lo, hi) -> np.ndarray:
+    """``np.clip(a, lo, hi)``, the same values at a fraction of its cost on the fits' small arrays (called
+    hundreds of thousands of times per benchmark image)."""
+    return np.minimum(np.maximum(a, lo), hi)
+
+
 def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     h, w = img.shape
-    x = np.clip(x, 0, w - 1.0001)
-    y = np.clip(y, 0, h - 1.0001)
+    x = _clamp(x, 0, w - 1.0001)
+    y = _clamp(y, 0, h - 1.0001)
     x0, y0 = x.astype(np.int64), y.astype(np.int64)
     fx, fy = x - x0, y - y0
-    return (img[y0, x0] * (1 - fx) * (1 - fy) + img[y0, x0 + 1] * fx * (1 - fy)
-            + img[y0 + 1, x0] * (1 - fx) * fy + img[y0 + 1, x0 + 1] * fx * fy)
+    flat = img.reshape(-1)
+    i = y0 * w + x0  # the four neighbours from the flat image: the same values as img[y0, x0] etc., faster
+    return (flat[i] * (1 - fx) * (1 - fy) + flat[i + 1] * fx * (1 - fy)
+            + flat[i + w] * (1 - fx) * fy + flat[i + w + 1] * fx * fy)
 
 
 @dataclass(frozen=True)
@@ -270,8 +278,8 @@ def fit_translation(R: np.ndarray, t: np.ndarray, K: np.ndarray, image_to_view: 
                 return r2
             # an outline point counts only against a mask edge that faces the same way: the edge of an
             # occluder across the object faces elsewhere (and costs the truncation, as a hidden point does)
-            qx = np.clip(np.rint(Q[:, 0]).astype(np.int64), 0, w * f - 1)
-            qy = np.clip(np.rint(Q[:, 1]).astype(np.int64), 0, h * f - 1)
+            qx = _clamp(np.rint(Q[:, 0]).astype(np.int64), 0, w * f - 1)
+            qy = _clamp(np.rint(Q[:, 1]).astype(np.int64), 0, h * f - 1)
             facing = (mask_normal[labels[qy, qx]] * sil_normal).sum(axis=1) >= config.min_cos
             return np.where(facing, r2, np.inf)
 

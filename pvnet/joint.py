@@ -45,7 +45,8 @@ from scipy.optimize import least_squares
 from pvbench.errors import PvbenchError
 from pvbench.geometry.raster import rasterize_silhouette
 
-from .contour import ContourConfig, ContourFit, _bilinear, _outline, _supersampled_intrinsics, fit_translation, mask_edges
+from .contour import (ContourConfig, ContourFit, _bilinear, _clamp, _outline, _supersampled_intrinsics, fit_translation,
+                      mask_edges)
 from .pnp import PnPConfig, _rodrigues, _whitening
 
 __all__ = ["JointConfig", "JointFit", "fit_pose", "surface_points", "whitened_keypoints"]
@@ -237,8 +238,8 @@ def fit_pose(R: np.ndarray, t: np.ndarray, K: np.ndarray, image_to_view: np.ndar
             e = (W @ (_proj(K, X @ Rx.T + tx) - mu)[:, :, None])[:, :, 0].reshape(-1) * w_kp
             Q = _proj(Kf, Y @ Rx.T + tx)
             d = _bilinear(edges.dist, Q[:, 0], Q[:, 1])
-            qx = np.clip(np.rint(Q[:, 0]).astype(np.int64), 0, w * f - 1)
-            qy = np.clip(np.rint(Q[:, 1]).astype(np.int64), 0, h * f - 1)
+            qx = _clamp(np.rint(Q[:, 0]).astype(np.int64), 0, w * f - 1)
+            qy = _clamp(np.rint(Q[:, 1]).astype(np.int64), 0, h * f - 1)
             facing = (edges.normal[edges.labels[qy, qx]] * n_y).sum(1) >= contour.min_cos
             d = np.where(facing, np.minimum(d, tau), tau) / f
             return np.concatenate([e, w_c * d])
