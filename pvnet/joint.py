@@ -49,7 +49,8 @@ from .contour import (ContourConfig, ContourFit, _bilinear, _clamp, _outline, _s
                       mask_edges)
 from .pnp import PnPConfig, _rodrigues, _whitening
 
-__all__ = ["JointConfig", "JointFit", "fit_pose", "surface_points", "whitened_keypoints"]
+__all__ = ["JointConfig", "JointFit", "fit_pose", "keypoints_on_mask", "surface_points", "surface_samples",
+           "whitened_keypoints"]
 
 
 @dataclass(frozen=True)
@@ -62,6 +63,10 @@ class JointConfig:
         band: surface points whose projection lies within this of the silhouette's outline are its points.
         samples: surface points sampled on the mesh (seeded, area-weighted).
         max_rotation_deg: a fit that turns the object further than this from PnP's rotation is refused.
+        hidden_keypoint_weight: the weight, in the keypoint term (and in the rotation search's), of a voted
+            keypoint that lies outside the predicted mask (1: every keypoint alike). Such a keypoint is voted
+            by rays that all come from one side of it, and ray intersections there are pulled towards the
+            mask.
     """
 
     contour_weight: float = 64.0
@@ -69,16 +74,18 @@ class JointConfig:
     band: float = 0.5
     samples: int = 8000
     max_rotation_deg: float = 30.0
+    hidden_keypoint_weight: float = 1.0
 
     def __post_init__(self):
         ok = {"contour_weight": self.contour_weight >= 0, "rounds": isinstance(self.rounds, int) and self.rounds >= 1,
               "band": self.band > 0, "samples": isinstance(self.samples, int) and self.samples >= 100,
-              "max_rotation_deg": 0 < self.max_rotation_deg <= 180}
+              "max_rotation_deg": 0 < self.max_rotation_deg <= 180,
+              "hidden_keypoint_weight": 0 < self.hidden_keypoint_weight <= 1}
         bad = [n for n, good in ok.items() if not good]
         if bad:
             raise PvbenchError(f"joint fit: bad {', '.join(f'{n}={getattr(self, n)!r}' for n in bad)} "
                                "(contour_weight >= 0, rounds an integer >= 1, band > 0, samples an integer >= 100, "
-                               "0 < max_rotation_deg <= 180)")
+                               "0 < max_rotation_deg <= 180, 0 < hidden_keypoint_weight <= 1)")
 
 
 @dataclass(frozen=True)
@@ -151,6 +158,19 @@ def whitened_keypoints(keypoints_3d: np.ndarray, keypoints_2d: np.ndarray, cov: 
     return X[use], mu[use], _whitening(C[use], pnp.cov_floor_px2)
 
 
+def keypoints_on_mask(mu: np.ndarray, mask: np.ndarray, image_to_view: np.ndarray, f: int) -> np.ndarray:
+    """``(K,)`` bool: which voted keypoints ``mu`` (image pixels) lie on ``mask``, the predicted mask in the
+    view at ``f`` times its resolution."""
+    A = np.vstack([np.asarray(image_to_view, np.float64), [0.0, 0.0, 1.0]])
+    S = np.array([[f, 0.0, (f - 1) / 2], [0.0, f, (f - 1) / 2], [0.0, 0.0, 1.0]])
+    qi = np.rint((np.c_[mu, np.ones(len(mu))] @ (S @ A).T)[:, :2]).astype(np.int64)
+    h, w = mask.shape
+    inside = (qi[:, 0] >= 0) & (qi[:, 0] < w) & (qi[:, 1] >= 0) & (qi[:, 1] < h)
+    on_mask = np.zeros(len(mu), bool)
+    on_mask[inside] = mask[qi[inside, 1], qi[inside, 0]]
+    return on_mask
+
+
 def _proj(Km: np.ndarray, Xc: np.ndarray) -> np.ndarray:
     """``(N, 2)`` pixels of camera-frame points under a general 3x3 intrinsic matrix."""
     p = Xc @ Km.T
@@ -199,6 +219,9 @@ def fit_pose(R: np.ndarray, t: np.ndarray, K: np.ndarray, image_to_view: np.ndar
     if voted is None:
         return keep("fewer than 4 voted keypoints")
     X, mu, W = voted
+    if config.hidden_keypoint_weight != 1.0:  # a keypoint off the mask weighs less in the squared term
+        on_mask = keypoints_on_mask(mu, edges.mask, image_to_view, f)
+        W = W * np.where(on_mask, 1.0, np.sqrt(config.hidden_keypoint_weight))[:, None, None]
     Y_all = surface if surface is not None else surface_points(vertices, faces, config.samples)
     tau = contour.tau * f
     w_kp = 1.0 / np.sqrt(len(X))

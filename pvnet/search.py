@@ -45,7 +45,8 @@ from pvbench.errors import PvbenchError
 from pvbench.geometry.raster import rasterize_silhouette
 
 from .contour import ContourConfig, mask_edges
-from .joint import JointConfig, JointFit, _angle_deg, fit_pose, surface_points, whitened_keypoints
+from .joint import (JointConfig, JointFit, _angle_deg, fit_pose, keypoints_on_mask, surface_points,
+                    whitened_keypoints)
 from .pnp import PnPConfig, _rodrigues
 
 __all__ = ["SearchConfig", "SearchFit", "keypoint_translation", "rotation_offsets", "search_pose",
@@ -140,9 +141,11 @@ def rotation_offsets(config: SearchConfig = SearchConfig()) -> np.ndarray:
     return np.stack([np.eye(3)] + [_rodrigues(a * np.radians(g)) for g in config.angles_deg for a in axes])
 
 
-def keypoint_translation(R: np.ndarray, keypoints_3d: np.ndarray, keypoints_2d: np.ndarray, K: np.ndarray) -> np.ndarray:
+def keypoint_translation(R: np.ndarray, keypoints_3d: np.ndarray, keypoints_2d: np.ndarray, K: np.ndarray,
+                         weights: np.ndarray | None = None) -> np.ndarray:
     """The translation whose projection of ``R``-rotated keypoints best fits the voted ones (linear least
-    squares of the projection equations, each multiplied by its depth)."""
+    squares of the projection equations, each multiplied by its depth; each keypoint's two equations
+    weighted by ``weights``, when given)."""
     Xr = np.asarray(keypoints_3d, np.float64) @ R.T
     u = keypoints_2d[:, 0] - K[0, 2]
     v = keypoints_2d[:, 1] - K[1, 2]
@@ -150,6 +153,9 @@ def keypoint_translation(R: np.ndarray, keypoints_3d: np.ndarray, keypoints_2d: 
     b = np.zeros(2 * len(Xr))
     A[0::2, 0], A[0::2, 2], b[0::2] = K[0, 0], -u, u * Xr[:, 2] - K[0, 0] * Xr[:, 0]
     A[1::2, 1], A[1::2, 2], b[1::2] = K[1, 1], -v, v * Xr[:, 2] - K[1, 1] * Xr[:, 1]
+    if weights is not None:
+        r = np.repeat(np.sqrt(np.asarray(weights, np.float64)), 2)
+        A, b = A * r[:, None], b * r
     return np.linalg.lstsq(A, b, rcond=None)[0]
 
 
@@ -191,6 +197,10 @@ def search_pose(joint: JointFit, joint_ms: float, K: np.ndarray, image_to_view: 
     if voted is None:
         return stand("fewer than 4 voted keypoints")
     X, mu, W = voted
+    kp_weights = None  # a keypoint off the mask weighs less (JointConfig.hidden_keypoint_weight)
+    if joint_config.hidden_keypoint_weight != 1.0:
+        kp_weights = np.where(keypoints_on_mask(mu, M, image_to_view, 1), 1.0, joint_config.hidden_keypoint_weight)
+        W = W * np.sqrt(kp_weights)[:, None, None]
     n_mask = max(int(M.sum()), 1)
     points = surface if surface is not None else surface_points(vertices, faces, joint_config.samples)
 
@@ -215,7 +225,7 @@ def search_pose(joint: JointFit, joint_ms: float, K: np.ndarray, image_to_view: 
     screened = []
     for i, D in enumerate(offsets):
         R = D @ R0
-        t = keypoint_translation(R, X, mu, K)
+        t = keypoint_translation(R, X, mu, K, kp_weights)
         if not (np.all(np.isfinite(t)) and t[2] > 0.05 * t0[2]):
             continue
         miss, extra, _ = parts(R, t, screen=True)

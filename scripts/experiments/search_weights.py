@@ -9,11 +9,12 @@ varies only the choice among the same candidates. Also prints how many targets h
 (the best a choice could do) and writes the candidates to OUT.json.
 
 usage: .venv/bin/python scripts/experiments/search_weights.py MODEL_DIR PROTOCOLS_DIR OBJECT PROTOCOLS COUNT OUT.json \\
-           [STARTS [SPLIT]]
+           [STARTS [SPLIT [HIDDEN_WEIGHT]]]
    e.g. .venv/bin/python scripts/experiments/search_weights.py workspace/exp-jitter/models/jitter-0.85-1.2 \\
             workspace/exp-jitter/protocols duck lm,lmo 60 workspace/search-duck.json
 STARTS: the hypotheses that start a joint fit (``SearchConfig.starts``, default 3); SPLIT: the datasets' split
-(test). A "protocol" is a folder PROTOCOLS_DIR/PROTOCOL/OBJECT, so any BOP folder of that shape works, e.g. a
+(test); HIDDEN_WEIGHT: ``JointConfig.hidden_keypoint_weight`` (default 1: the keypoints off the mask weigh as
+the others). A "protocol" is a folder PROTOCOLS_DIR/PROTOCOL/OBJECT, so any BOP folder of that shape works, e.g. a
 validation set rendered apart from the benchmark's.
 """
 import json
@@ -25,13 +26,16 @@ import torch
 from pvbench.benchmark.evaluate import model_points, score
 from pvbench.dataset.reader import BopDataset
 from pvbench.pvnet.predict import Predictor
+from pvbench.pvnet.joint import JointConfig
 from pvbench.pvnet.search import SearchConfig
 
 torch.set_num_threads(2)
 model, root, obj, protocols, count, out = sys.argv[1:7]
 starts = int(sys.argv[7]) if len(sys.argv) > 7 else SearchConfig().starts
 split = sys.argv[8] if len(sys.argv) > 8 else "test"
-predictor = Predictor(model, device="cpu", refine="search", search=SearchConfig(starts=starts))
+hidden = float(sys.argv[9]) if len(sys.argv) > 9 else 1.0
+predictor = Predictor(model, device="cpu", refine="search", search=SearchConfig(starts=starts),
+                      joint=JointConfig(hidden_keypoint_weight=hidden))
 obj_id = predictor.meta.objects[0].id
 targets = []
 for proto in protocols.split(","):
@@ -51,7 +55,8 @@ for proto in protocols.split(","):
                     s = score(np.array(c["R"]), np.array(c["t"]), t.T_m2c, lab.camera.K, pts, info.diameter,
                               info.symmetric)
                     cands.append({k: c[k] for k in ("hypothesis", "miss", "extra", "keypoints")}
-                                 | {"proj_pass": bool(s["proj_pass"]), "add_pass": bool(s["add_pass"])})
+                                 | {"proj_pass": bool(s["proj_pass"]), "add_pass": bool(s["add_pass"]),
+                                    "depth_err_rel": float(s["depth_err_rel"])})
             targets.append({"protocol": proto, "im_id": int(lab.im_id), "occlusion": 1.0 - float(t.visib_fract),
                             "candidates": cands})
 json.dump(targets, open(out, "w"))
@@ -79,3 +84,8 @@ for proto in protocols.split(","):
     ts = [t for t in targets if t["protocol"] == proto]
     best.append(f"{proto}: {100 * np.mean([any(c['proj_pass'] for c in t['candidates']) for t in ts]):.1f}% 2D projection")
 print("any candidate passing:", ", ".join(best))
+defaults = SearchConfig()
+depth = [chosen(t["candidates"], defaults.extra_weight, defaults.keypoint_weight)["depth_err_rel"]
+         for t in targets if t["candidates"]]
+print(f"the default choice's depth error (estimated over true depth - 1): median {100 * np.median(depth):+.1f}%, "
+      f"too far for {100 * np.mean(np.array(depth) > 0):.0f}% of the targets")

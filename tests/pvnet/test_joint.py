@@ -7,7 +7,7 @@ import pytest
 
 from pvbench.errors import PvbenchError
 from pvbench.geometry.rotations import axis_angle_to_matrix
-from pvbench.pvnet.joint import JointConfig, fit_pose, surface_points
+from pvbench.pvnet.joint import JointConfig, fit_pose, keypoints_on_mask, surface_points
 
 from test_contour import K, _scene  # the synthetic crop of the duck (the ``duck`` fixture: tests/conftest.py)
 
@@ -81,7 +81,44 @@ def test_surface_points_are_seeded_and_on_the_mesh(duck) -> None:
 
 
 @pytest.mark.parametrize("field, value", [("contour_weight", -1.0), ("rounds", 0), ("band", 0.0), ("samples", 10),
-                                          ("max_rotation_deg", 0.0)])
+                                          ("max_rotation_deg", 0.0), ("hidden_keypoint_weight", 0.0),
+                                          ("hidden_keypoint_weight", 1.5)])
 def test_bad_settings_are_refused_by_name(field: str, value) -> None:
     with pytest.raises(PvbenchError, match=f"joint fit: bad {field}={value!r}"):
         JointConfig(**{field: value})
+
+
+def test_keypoints_on_mask_are_looked_up_in_the_supersampled_view() -> None:
+    # the view: image pixels halved and shifted by (10, 20); supersampled twice, pixel centres at integers
+    image_to_view = np.array([[0.5, 0.0, -10.0], [0.0, 0.5, -20.0]])
+    mask = np.zeros((40, 60), bool)
+    mask[10:20, 30:40] = True  # view pixels (15-20, 5-10) at f = 2
+    # image (56, 56) -> view (18, 8) -> supersampled (36.5, 16.5): on; (20, 46) -> view (0, 3): off;
+    # far outside the view: off
+    mu = np.array([[56.0, 56.0], [20.0, 46.0], [1e4, -1e4]])
+    assert keypoints_on_mask(mu, mask, image_to_view, 2).tolist() == [True, False, False]
+
+
+def test_a_voted_keypoint_off_the_mask_weighs_less(duck, duck_keypoints) -> None:
+    """The votes of the true pose, with one keypoint's vote moved 12 px off the object (off the mask), as the
+    one-sided rays of a hidden keypoint misplace it: weighing the keypoints off the mask less keeps the
+    rotation nearer the truth (the keypoint term alone, so that the outline does not mask the effect)."""
+    t_true = np.array([0.02, -0.01, 0.8])
+    R, m, logit = _scene(duck, t_true)
+    V, F, _ = duck
+    surface = surface_points(V, F, 8000)
+    cov = np.tile(np.eye(2) * 2.0, (len(duck_keypoints), 1, 1))
+    uv = _project(R, t_true, duck_keypoints)
+    centre = uv.mean(0)
+    k = int(np.argmax(np.linalg.norm(uv - centre, axis=1)))  # the outermost keypoint, moved further out
+    uv[k] += 12.0 * (uv[k] - centre) / np.linalg.norm(uv[k] - centre)
+    mask = np.asarray(logit) > 0
+    f = 1
+    assert not keypoints_on_mask(uv[k:k + 1], mask, m, f)[0]
+    errors = {}
+    for w in (1.0, 0.05):
+        fit = fit_pose(R, t_true, K, m, logit, V, F, duck_keypoints, uv, cov,
+                       config=JointConfig(contour_weight=0.0, hidden_keypoint_weight=w), surface=surface)
+        assert fit.accepted
+        errors[w] = _angle(fit.R, R)
+    assert errors[1.0] > 0.5 and errors[0.05] < 0.25 * errors[1.0], errors

@@ -32,6 +32,13 @@ def test_the_keypoints_translation_is_exact_for_exact_keypoints(duck_keypoints) 
     R = axis_angle_to_matrix(np.array([0.2, 1.0, -0.4]), 1.3)
     t = np.array([0.05, -0.03, 0.9])
     assert np.allclose(keypoint_translation(R, duck_keypoints, _project(R, t, duck_keypoints), K), t, atol=1e-9)
+    # a keypoint of weight 0 does not count, however wrong its vote
+    uv = _project(R, t, duck_keypoints)
+    uv[2] += 40.0
+    weights = np.ones(len(uv))
+    weights[2] = 0.0
+    assert np.allclose(keypoint_translation(R, duck_keypoints, uv, K, weights), t, atol=1e-9)
+    assert not np.allclose(keypoint_translation(R, duck_keypoints, uv, K), t, atol=1e-4)
 
 
 def test_the_splatted_silhouette_matches_the_rasterised_one(duck) -> None:
