@@ -11,6 +11,8 @@ kept), and each method's poses to ``results/bop19/METHOD_DATASET-SPLIT.csv``
 instead (with the protocols ``--protocols`` names, if any). Each model is
 also scored with the plain pixel filter where its variant filters pixels
 (``--also-filters``), and ``--filter`` replaces the variant's filter.
+``--resume`` continues an interrupted run: the units (a model or the oracle on
+one protocol and object) it finished wait in ``results/partial/``.
 See :func:`pvbench.benchmark.run.evaluate_protocols`.
 """
 
