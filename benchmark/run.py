@@ -324,7 +324,12 @@ def evaluate_protocols(
               first_pass_mask=first_pass_mask, refine=refine)
     units = _units(jobs, oracle)
     partial = out / PARTIAL_DIR
-    saves = [partial / _unit_file(job, model, kw) for job, model in units]
+    data_stamps: dict[tuple[str, str], list] = {}  # each test set's files hashed once, whatever its units
+    for job, _ in units:
+        if (str(job.data_root), job.data_split) not in data_stamps:
+            data_stamps[str(job.data_root), job.data_split] = _data_stamps(job)
+    saves = [partial / _unit_file(job, model, kw, data_stamps[str(job.data_root), job.data_split])
+             for job, model in units]
     per_unit: dict[int, list[dict]] = {}
     notes: list[str] = []
     if resume:
@@ -440,16 +445,22 @@ def _stamps(paths) -> list:
     return out
 
 
-def _unit_file(job: _Job, model: tuple[str, str, Path] | None, kw: dict) -> str:
+def _data_stamps(job: _Job) -> list:
+    """:func:`_stamps` of a job's test set: its manifest (when pvbench rendered it) and its labels."""
+    root = Path(job.data_root)
+    return _stamps([root / "pvbench_manifest.json", *(root / job.data_split).glob("*/scene_gt.json")])
+
+
+def _unit_file(job: _Job, model: tuple[str, str, Path] | None, kw: dict, data: list) -> str:
     """The file name of a unit's saved rows: its names, and a hash of everything its rows depend on (the
-    version, the test set's files, the model's files, the settings), so that only the same unit resumes."""
+    version, the test set's files (``data``: their :func:`_stamps`), the model's files, the settings), so
+    that only the same unit resumes."""
     import hashlib
     import json
 
     from pvbench import __version__
 
     root = Path(job.data_root)
-    data = _stamps([root / "pvbench_manifest.json", *(root / job.data_split).glob("*/scene_gt.json")])
     identity = {
         "pvbench": __version__, "protocol": job.protocol, "reference": job.reference, "data_root": str(root.resolve()),
         "split": job.data_split, "obj_id": job.obj_id, "data": data,

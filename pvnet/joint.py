@@ -49,8 +49,8 @@ from .contour import (ContourConfig, ContourFit, _bilinear, _clamp, _outline, _s
                       mask_edges)
 from .pnp import PnPConfig, _rodrigues, _whitening
 
-__all__ = ["JointConfig", "JointFit", "fit_pose", "keypoints_on_mask", "surface_points", "surface_samples",
-           "whitened_keypoints"]
+__all__ = ["JointConfig", "JointFit", "fit_pose", "hidden_keypoint_weights", "keypoints_on_mask", "surface_points",
+           "surface_samples", "whitened_keypoints"]
 
 
 @dataclass(frozen=True)
@@ -162,13 +162,21 @@ def keypoints_on_mask(mu: np.ndarray, mask: np.ndarray, image_to_view: np.ndarra
     """``(K,)`` bool: which voted keypoints ``mu`` (image pixels) lie on ``mask``, the predicted mask in the
     view at ``f`` times its resolution."""
     A = np.vstack([np.asarray(image_to_view, np.float64), [0.0, 0.0, 1.0]])
-    S = np.array([[f, 0.0, (f - 1) / 2], [0.0, f, (f - 1) / 2], [0.0, 0.0, 1.0]])
-    qi = np.rint((np.c_[mu, np.ones(len(mu))] @ (S @ A).T)[:, :2]).astype(np.int64)
+    qi = np.rint((np.c_[mu, np.ones(len(mu))] @ _supersampled_intrinsics(A, f).T)[:, :2]).astype(np.int64)
     h, w = mask.shape
     inside = (qi[:, 0] >= 0) & (qi[:, 0] < w) & (qi[:, 1] >= 0) & (qi[:, 1] < h)
     on_mask = np.zeros(len(mu), bool)
     on_mask[inside] = mask[qi[inside, 1], qi[inside, 0]]
     return on_mask
+
+
+def hidden_keypoint_weights(mu: np.ndarray, mask: np.ndarray, image_to_view: np.ndarray, f: int,
+                            weight: float) -> np.ndarray | None:
+    """``(K,)`` weights of the voted keypoints in the fits' squared keypoint terms: ``weight`` for a keypoint
+    off ``mask`` (:func:`keypoints_on_mask`), 1 on it; None where ``weight`` is 1 (every keypoint alike)."""
+    if weight == 1.0:
+        return None
+    return np.where(keypoints_on_mask(mu, mask, image_to_view, f), 1.0, weight)
 
 
 def _proj(Km: np.ndarray, Xc: np.ndarray) -> np.ndarray:
@@ -219,9 +227,9 @@ def fit_pose(R: np.ndarray, t: np.ndarray, K: np.ndarray, image_to_view: np.ndar
     if voted is None:
         return keep("fewer than 4 voted keypoints")
     X, mu, W = voted
-    if config.hidden_keypoint_weight != 1.0:  # a keypoint off the mask weighs less in the squared term
-        on_mask = keypoints_on_mask(mu, edges.mask, image_to_view, f)
-        W = W * np.where(on_mask, 1.0, np.sqrt(config.hidden_keypoint_weight))[:, None, None]
+    kp_weights = hidden_keypoint_weights(mu, edges.mask, image_to_view, f, config.hidden_keypoint_weight)
+    if kp_weights is not None:  # a keypoint off the mask weighs less in the squared term
+        W = W * np.sqrt(kp_weights)[:, None, None]
     Y_all = surface if surface is not None else surface_points(vertices, faces, config.samples)
     tau = contour.tau * f
     w_kp = 1.0 / np.sqrt(len(X))

@@ -45,7 +45,7 @@ from pvbench.errors import PvbenchError
 from pvbench.geometry.raster import rasterize_silhouette
 
 from .contour import ContourConfig, mask_edges
-from .joint import (JointConfig, JointFit, _angle_deg, fit_pose, keypoints_on_mask, surface_points,
+from .joint import (JointConfig, JointFit, _angle_deg, fit_pose, hidden_keypoint_weights, surface_points,
                     whitened_keypoints)
 from .pnp import PnPConfig, _rodrigues
 
@@ -197,9 +197,8 @@ def search_pose(joint: JointFit, joint_ms: float, K: np.ndarray, image_to_view: 
     if voted is None:
         return stand("fewer than 4 voted keypoints")
     X, mu, W = voted
-    kp_weights = None  # a keypoint off the mask weighs less (JointConfig.hidden_keypoint_weight)
-    if joint_config.hidden_keypoint_weight != 1.0:
-        kp_weights = np.where(keypoints_on_mask(mu, M, image_to_view, 1), 1.0, joint_config.hidden_keypoint_weight)
+    kp_weights = hidden_keypoint_weights(mu, M, image_to_view, 1, joint_config.hidden_keypoint_weight)
+    if kp_weights is not None:  # a keypoint off the mask weighs less (JointConfig.hidden_keypoint_weight)
         W = W * np.sqrt(kp_weights)[:, None, None]
     n_mask = max(int(M.sum()), 1)
     points = surface if surface is not None else surface_points(vertices, faces, joint_config.samples)
