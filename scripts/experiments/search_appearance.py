@@ -78,42 +78,21 @@ if os.path.exists(out):
 else:
     import torch
 
-    from pvbench.benchmark.evaluate import model_points, score
-    from pvbench.dataset.reader import BopDataset
     from pvbench.pvnet.predict import Predictor
+    from search_probe import search_targets
+
+    def colours(c, R, tt, sample, lab, ti, pred, context):
+        P, col = context
+        true_mask = sample.masks_visib[ti] if sample.masks_visib else None
+        chroma, grey, covered = appearance(sample.rgb, pred.mask, lab.camera.K, R, tt, P, col)
+        tc = appearance(sample.rgb, true_mask, lab.camera.K, R, tt, P, col) if true_mask is not None \
+            else (float("nan"),) * 3
+        return {"chroma": chroma, "grey": grey, "covered": covered, "chroma_true_mask": tc[0], "grey_true_mask": tc[1]}
 
     torch.set_num_threads(2)
     predictor = Predictor(model, device="cpu", refine="search")
-    obj_id = predictor.meta.objects[0].id
-    targets = []
-    for proto in protocols.split(","):
-        ds = BopDataset(f"{root}/{proto}/{obj}", "test")
-        info, mesh = ds.models.info(obj_id), ds.models.mesh(obj_id)
-        pts = model_points(np.asarray(mesh.vertices))
-        P, col = colour_points(mesh.vertices, mesh.faces, mesh.colors, 60000)
-        n = 0
-        for lab in ds.labels:
-            for ti, t in enumerate(lab.targets):
-                if n >= int(count) or t.obj_id != obj_id:
-                    continue
-                n += 1
-                sample = ds.load(lab, depth=False)
-                pred = {q.obj_id: q for q in predictor.predict(sample.rgb, lab.camera)}[obj_id]
-                cands = []
-                if pred.refinement is not None and pred.refinement.get("candidates"):
-                    true_mask = sample.masks_visib[ti] if sample.masks_visib else None
-                    for c in pred.refinement["candidates"]:
-                        R, tt = np.array(c["R"]), np.array(c["t"])
-                        s = score(R, tt, t.T_m2c, lab.camera.K, pts, info.diameter, info.symmetric)
-                        chroma, grey, covered = appearance(sample.rgb, pred.mask, lab.camera.K, R, tt, P, col)
-                        tc = appearance(sample.rgb, true_mask, lab.camera.K, R, tt, P, col) if true_mask is not None \
-                            else (float("nan"),) * 3
-                        cands.append({k: c[k] for k in ("hypothesis", "miss", "extra", "keypoints")}
-                                     | {"proj_pass": bool(s["proj_pass"]), "add_pass": bool(s["add_pass"]),
-                                        "chroma": chroma, "grey": grey, "covered": covered,
-                                        "chroma_true_mask": tc[0], "grey_true_mask": tc[1]})
-                targets.append({"protocol": proto, "im_id": int(lab.im_id), "occlusion": 1.0 - float(t.visib_fract),
-                                "candidates": cands})
+    targets = search_targets(predictor, root, obj, protocols, count, extra=colours,
+                             setup=lambda ds, mesh: colour_points(mesh.vertices, mesh.faces, mesh.colors, 60000))
     json.dump(targets, open(out, "w"))
 
 

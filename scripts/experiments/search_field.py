@@ -27,10 +27,9 @@ import numpy as np
 import torch
 
 import pvbench.pvnet.predict as predict_module
-from pvbench.benchmark.evaluate import model_points, score
-from pvbench.dataset.reader import BopDataset
 from pvbench.pvnet.predict import Predictor
 from pvbench.pvnet.search import SearchConfig
+from search_probe import search_targets
 
 torch.set_num_threads(2)
 model, root, obj, protocols, count, out = sys.argv[1:7]
@@ -73,29 +72,7 @@ def search_with_field(joint, joint_ms, K, image_to_view, logit, vertices, faces,
 Predictor._vote_and_solve = keep_field
 predict_module.search_pose = search_with_field
 predictor = Predictor(model, device="cpu", refine="search")
-obj_id = predictor.meta.objects[0].id
-targets = []
-for proto in protocols.split(","):
-    ds = BopDataset(f"{root}/{proto}/{obj}", "test")
-    info, mesh = ds.models.info(obj_id), ds.models.mesh(obj_id)
-    pts = model_points(np.asarray(mesh.vertices))
-    n = 0
-    for lab in ds.labels:
-        for t in lab.targets:
-            if n >= int(count) or t.obj_id != obj_id:
-                continue
-            n += 1
-            pred = {q.obj_id: q for q in predictor.predict(ds.load(lab, depth=False).rgb, lab.camera)}[obj_id]
-            cands = []
-            if pred.refinement is not None and pred.refinement.get("candidates"):
-                for c in pred.refinement["candidates"]:
-                    s = score(np.array(c["R"]), np.array(c["t"]), t.T_m2c, lab.camera.K, pts, info.diameter,
-                              info.symmetric)
-                    cands.append({k: c[k] for k in ("hypothesis", "miss", "extra", "keypoints", "inl99", "inl95",
-                                                    "angle")}
-                                 | {"proj_pass": bool(s["proj_pass"]), "add_pass": bool(s["add_pass"])})
-            targets.append({"protocol": proto, "im_id": int(lab.im_id), "occlusion": 1.0 - float(t.visib_fract),
-                            "candidates": cands})
+targets = search_targets(predictor, root, obj, protocols, count, keys=("inl99", "inl95", "angle"))
 json.dump(targets, open(out, "w"))
 
 d = SearchConfig()

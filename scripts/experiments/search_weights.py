@@ -23,11 +23,10 @@ import sys
 import numpy as np
 import torch
 
-from pvbench.benchmark.evaluate import model_points, score
-from pvbench.dataset.reader import BopDataset
 from pvbench.pvnet.predict import Predictor
 from pvbench.pvnet.joint import JointConfig
 from pvbench.pvnet.search import SearchConfig
+from search_probe import search_targets
 
 torch.set_num_threads(2)
 model, root, obj, protocols, count, out = sys.argv[1:7]
@@ -36,29 +35,7 @@ split = sys.argv[8] if len(sys.argv) > 8 else "test"
 hidden = float(sys.argv[9]) if len(sys.argv) > 9 else 1.0
 predictor = Predictor(model, device="cpu", refine="search", search=SearchConfig(starts=starts),
                       joint=JointConfig(hidden_keypoint_weight=hidden))
-obj_id = predictor.meta.objects[0].id
-targets = []
-for proto in protocols.split(","):
-    ds = BopDataset(f"{root}/{proto}/{obj}", split)
-    info, mesh = ds.models.info(obj_id), ds.models.mesh(obj_id)
-    pts = model_points(np.asarray(mesh.vertices))
-    n = 0
-    for lab in ds.labels:
-        for t in lab.targets:
-            if n >= int(count) or t.obj_id != obj_id:
-                continue
-            n += 1
-            pred = {q.obj_id: q for q in predictor.predict(ds.load(lab, depth=False).rgb, lab.camera)}[obj_id]
-            cands = []
-            if pred.refinement is not None and pred.refinement.get("candidates"):
-                for c in pred.refinement["candidates"]:
-                    s = score(np.array(c["R"]), np.array(c["t"]), t.T_m2c, lab.camera.K, pts, info.diameter,
-                              info.symmetric)
-                    cands.append({k: c[k] for k in ("hypothesis", "miss", "extra", "keypoints")}
-                                 | {"proj_pass": bool(s["proj_pass"]), "add_pass": bool(s["add_pass"]),
-                                    "depth_err_rel": float(s["depth_err_rel"])})
-            targets.append({"protocol": proto, "im_id": int(lab.im_id), "occlusion": 1.0 - float(t.visib_fract),
-                            "candidates": cands})
+targets = search_targets(predictor, root, obj, protocols, count, split)
 json.dump(targets, open(out, "w"))
 
 
