@@ -57,6 +57,7 @@ from numpy.typing import ArrayLike
 from torch import Tensor
 
 from pvbench.errors import PvbenchError
+from pvbench.geometry.transforms import make_transform
 
 from .filters import get_pixel_filter
 from .voting import KeypointVotes, VotingConfig, vote_keypoints
@@ -153,12 +154,7 @@ class PoseResult:
     @property
     def T_m2c(self) -> np.ndarray | None:
         """``(4, 4)`` model-to-camera pose, ``None`` without a pose."""
-        if not self.has_pose:
-            return None
-        T = np.eye(4)
-        T[:3, :3] = self.R
-        T[:3, 3] = self.t
-        return T
+        return make_transform(self.R, self.t) if self.has_pose else None
 
 
 def _fail(reason: str, k: int, method: str, n: int = 0, errs: np.ndarray | None = None, rms: float = math.nan,

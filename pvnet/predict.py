@@ -26,6 +26,7 @@ import torch
 from pvbench.dataset.models import ModelSet, open_models
 from pvbench.errors import PvbenchError
 from pvbench.geometry.camera import Camera
+from pvbench.geometry.transforms import make_transform
 
 from .checkpoint import CheckpointMeta, load_model
 from .contour import REFINEMENTS, ContourConfig, fit_translation
@@ -75,15 +76,13 @@ class Prediction:
 
     @property
     def has_pose(self) -> bool:
+        """A pose exists (accepted by PnP's bound or not: every pose is scored)."""
         return self.R is not None and self.t is not None
 
     @property
     def T_m2c(self) -> np.ndarray | None:
-        if not self.has_pose:
-            return None
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = self.R, self.t
-        return T
+        """``(4, 4)`` model-to-camera pose, ``None`` without a pose."""
+        return make_transform(self.R, self.t) if self.has_pose else None
 
     def as_dict(self) -> dict:
         """JSON-ready values."""
