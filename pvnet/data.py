@@ -70,7 +70,7 @@ from pvbench.errors import PvbenchError
 from pvbench.geometry.camera import Camera
 
 from .augment import NO_AUGMENT, AugmentConfig, augment_object_crop, augment_sample
-from .crops import CropSpec, projected_diameter
+from .crops import CropSpec, projected_diameter, warp_labels
 
 __all__ = [
     "IMAGENET_MEAN",
@@ -85,6 +85,7 @@ __all__ = [
     "normalize_image",
     "prepare_input",
     "resize_image",
+    "resize_bit_masks",
     "resize_label_map",
     "resized_size",
     "to_input_pixels",
@@ -96,6 +97,8 @@ IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
 IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
 #: The network's output stride: inputs are padded to a multiple of it.
 PAD_MULTIPLE = 8
+#: Objects per model whose amodal masks a sample can hold (one bit each of a uint8 map).
+AMODAL_MAX_OBJECTS = 8
 
 
 # --- scale and normalisation ---------------------------------------------------------
@@ -171,6 +174,20 @@ def resize_label_map(labels: np.ndarray, size_wh: tuple[int, int], num_classes: 
         take = (frac >= 0.5) & (frac > best)
         out[take] = c
         best = np.maximum(best, frac)
+    return out
+
+
+def resize_bit_masks(bits: np.ndarray, size_wh: tuple[int, int], num_classes: int) -> np.ndarray:
+    """Resize masks kept as bits of a ``(H, W)`` uint8 map (bit ``c``: object ``c``; they may overlap) to
+    ``size_wh``: each bit's mask is area-resized and kept where it covers at least half of a pixel."""
+    h, w = bits.shape
+    if (w, h) == tuple(size_wh):
+        return bits.astype(np.uint8)
+    interp = cv2.INTER_AREA if size_wh[0] < w else cv2.INTER_LINEAR
+    out = np.zeros((size_wh[1], size_wh[0]), np.uint8)
+    for c in range(num_classes):
+        frac = cv2.resize(((bits >> c) & 1).astype(np.float32), tuple(size_wh), interpolation=interp)
+        out[frac >= 0.5] |= np.uint8(1 << c)
     return out
 
 
@@ -355,11 +372,14 @@ class PoseDataset(Dataset):
             object-centric crops (the object at a fixed size whatever its
             distance; ``spec``'s scale then plays no part and ``crop_hw`` must
             be the crop's square); None: crops of the image at ``spec``'s scale.
+        amodal: add the ``amodal`` label, each object's whole silhouette
+            (BOP's ``mask``, hidden parts included), warped as the image is.
 
     ``dataset[i]`` is a dict: ``image`` ``(3, h, w)`` float32; ``mask``
     ``(h, w)`` bool (``C = 1``) or int64 label map; ``keypoints_2d`` ``(K, 2)``
     or ``(C, K, 2)`` float32 (input pixels); ``vertex`` ``(2KC, h, w)``
-    float32 (with ``with_vertex``); ``index`` int.
+    float32 (with ``with_vertex``); ``amodal`` ``(C, h, w)`` bool (with
+    ``amodal``); ``index`` int.
 
     Raises:
         PvbenchError: when no image shows any of the objects.
@@ -379,6 +399,7 @@ class PoseDataset(Dataset):
         cache: bool = False,
         min_visible_pixels: int = 20,
         object_crop: CropSpec | None = None,
+        amodal: bool = False,
     ) -> None:
         if not obj_ids:
             raise PvbenchError("no objects to train on")
@@ -397,6 +418,10 @@ class PoseDataset(Dataset):
         self.cache = cache
         self.min_visible_pixels = int(min_visible_pixels)
         self.object_crop = object_crop
+        self.amodal = bool(amodal)
+        if self.amodal and len(self.obj_ids) > AMODAL_MAX_OBJECTS:
+            raise PvbenchError(f"amodal masks are kept for at most {AMODAL_MAX_OBJECTS} objects per model, "
+                               f"got {len(self.obj_ids)}")
         if object_crop is not None:
             if self.crop_hw is None:
                 self.crop_hw = (object_crop.size, object_crop.size)
@@ -404,7 +429,7 @@ class PoseDataset(Dataset):
                 raise PvbenchError(f"object-centric crops are {object_crop.size}x{object_crop.size}, "
                                    f"but the training crop is {self.crop_hw[0]}x{self.crop_hw[1]}")
         self.epoch = 0
-        self._cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._cache: dict[int, tuple] = {}
         self.items = self._select_items()
         if not self.items:
             names = ", ".join(f"'{source.models.info(i).name}' (id {i})" if i in source.models else f"id {i}"
@@ -458,10 +483,11 @@ class PoseDataset(Dataset):
                                                   t.T_m2c[2, 3]))
         return np.array(out)
 
-    def _decoded(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``rgb`` (h, w, 3) uint8, label map (h, w) uint8, keypoints (C, K, 2) float64 and
-        projected diameters (C,) (0 for an absent object): resized to the input
-        scale, or at full resolution for object-centric crops."""
+    def _decoded(self, index: int) -> tuple:
+        """``rgb`` (h, w, 3) uint8, label map (h, w) uint8, keypoints (C, K, 2) float64,
+        projected diameters (C,) (0 for an absent object) and the amodal masks as bits
+        (h, w) uint8 (bit ``c``: object ``c``; None without ``amodal``): resized to the
+        input scale, or at full resolution for object-centric crops."""
         if index in self._cache:
             return self._cache[index]
         item = self.items[index]
@@ -471,10 +497,13 @@ class PoseDataset(Dataset):
         labels = np.zeros((h, w), np.uint8)
         kps = np.zeros((self.num_classes, self.num_keypoints, 2))
         extents = np.zeros(self.num_classes)
+        bits = np.zeros((h, w), np.uint8) if self.amodal else None
         for c, g in enumerate(item.gt_ids):
             if g < 0:
                 continue
             labels[sample.masks_visib[g] & (labels == 0)] = c + 1
+            if bits is not None:
+                bits[sample.masks[g]] |= np.uint8(1 << c)
             kps[c] = self.source.keypoints_2d(lab, g, self.num_keypoints - 1)
             t = lab.targets[g]
             extents[c] = projected_diameter(lab.camera.K, self.source.models.info(t.obj_id).diameter, t.T_m2c[2, 3])
@@ -484,7 +513,9 @@ class PoseDataset(Dataset):
             h2, w2 = rgb.shape[:2]
             labels = resize_label_map(labels, (w2, h2), self.num_classes)
             kps = to_input_pixels(kps, (h, w), (h2, w2))
-        out = (rgb, labels, kps, extents)
+            if bits is not None:
+                bits = resize_bit_masks(bits, (w2, h2), self.num_classes)
+        out = (rgb, labels, kps, extents, bits)
         if self.cache:
             self._cache[index] = out
         return out
@@ -501,15 +532,16 @@ class PoseDataset(Dataset):
         dataset, draw any epoch's augmentation without :meth:`set_epoch`.
         """
         epoch, index = (int(key[0]), int(key[1])) if isinstance(key, tuple) else (None, int(key))
-        rgb, labels, kps, extents = self._decoded(index)
+        rgb, labels, kps, extents, bits = self._decoded(index)
         rng = self.rng(index, epoch)
         present = [c for c, g in enumerate(self.items[index].gt_ids) if g >= 0]
         anchor = present[int(rng.integers(len(present)))] if len(present) > 1 else present[0]
         if self.object_crop is not None:
-            img, lab_out, kp_out, _ = augment_object_crop(
+            img, lab_out, kp_out, m = augment_object_crop(
                 rgb, labels, kps, kps[anchor, 0], float(extents[anchor]), self.object_crop, self.augment, rng,
                 self.spec.fill_rgb())
-            return self._pack(index, img, lab_out, kp_out)
+            bits_out = None if bits is None else warp_labels(bits, m, self.object_crop.size)
+            return self._pack(index, img, lab_out, kp_out, bits_out)
         crop = self.crop_hw
         if crop is None:
             h, w = labels.shape
@@ -519,14 +551,23 @@ class PoseDataset(Dataset):
                 img[:h, :w] = rgb
                 lab_out = np.zeros(crop, np.uint8)
                 lab_out[:h, :w] = labels
-                return self._pack(index, img, lab_out, kps)
-        img, lab_out, kp_out, _ = augment_sample(
+                bits_out = None
+                if bits is not None:
+                    bits_out = np.zeros(crop, np.uint8)
+                    bits_out[:h, :w] = bits
+                return self._pack(index, img, lab_out, kps, bits_out)
+        img, lab_out, kp_out, m = augment_sample(
             rgb, labels, kps, anchor, crop, self.augment, rng, self.spec.fill_rgb()
         )
-        return self._pack(index, img, lab_out, kp_out)
+        bits_out = None if bits is None else warp_labels(bits, m, 0, size_wh=(crop[1], crop[0]))
+        return self._pack(index, img, lab_out, kp_out, bits_out)
 
-    def _pack(self, index: int, img: np.ndarray, labels: np.ndarray, kps: np.ndarray) -> dict[str, Tensor]:
+    def _pack(self, index: int, img: np.ndarray, labels: np.ndarray, kps: np.ndarray,
+              bits: np.ndarray | None = None) -> dict[str, Tensor]:
         out: dict[str, Tensor] = {"image": normalize_image(img, self.spec), "index": torch.tensor(index)}
+        if bits is not None:
+            planes = (bits[None] >> np.arange(self.num_classes, dtype=np.uint8)[:, None, None]) & 1
+            out["amodal"] = torch.from_numpy(planes.astype(bool))
         kp = torch.from_numpy(kps.astype(np.float32))
         lab = torch.from_numpy(np.ascontiguousarray(labels))
         if self.num_classes == 1:

@@ -85,6 +85,9 @@ class _Outputs(nn.Module):
 
 
 def _output_names(net: nn.Module) -> tuple[str, ...]:
+    names = getattr(net, "split_names", None)
+    if names is not None:  # the network's outputs, in its head's order
+        return tuple(names)
     return ("seg", "vertex", "conf") if getattr(net, "conf_range", None) is not None else ("seg", "vertex")
 
 
@@ -159,7 +162,7 @@ class OnnxNetwork:
     """An exported network on onnxruntime, called like the torch network.
 
     ``net(image)`` with ``image`` a ``(N, 3, H, W)`` float tensor returns
-    ``{"seg", "vertex"[, "conf"]}`` float32 CPU tensors. ``threads``: intra-op
+    ``{"seg"[, "amodal"], "vertex"[, "conf"]}`` float32 CPU tensors. ``threads``: intra-op
     threads (default: onnxruntime's, one per core).
     """
 

@@ -155,6 +155,8 @@ class TrainingLoop:
         mask = batch["mask"].to(dev, non_blocking=nb)
         kps = batch["keypoints_2d"].to(dev, non_blocking=nb)
         labels = {"mask": mask, "vertex": batch_vector_field(mask, kps, self.dataset.num_classes), "keypoints_2d": kps}
+        if "amodal" in batch:
+            labels["amodal"] = batch["amodal"].to(dev, non_blocking=nb)
         lr = learning_rate(s.profile, step, s.steps_per_epoch, s.total_steps)
         for group in self.optimizer.param_groups:
             group["lr"] = lr

@@ -199,6 +199,16 @@ def seg_loss(seg_logits: Tensor, mask: Tensor) -> Tensor:
     return F.cross_entropy(seg_logits, target)
 
 
+def amodal_loss(amodal_logits: Tensor, amodal: Tensor) -> Tensor:
+    """Binary cross-entropy of each object's amodal-mask logit, averaged over objects and pixels.
+
+    Args:
+        amodal_logits: ``(B, C, H, W)`` logits (the network's ``amodal``).
+        amodal: ``(B, C, H, W)`` bool: each object's whole silhouette, hidden parts included.
+    """
+    return F.binary_cross_entropy_with_logits(amodal_logits, amodal.to(amodal_logits.dtype))
+
+
 def keypoint_cosine(pred_vertex: Tensor, gt_vertex: Tensor) -> Tensor:
     """Cosine between predicted and label vectors per keypoint and pixel.
 
@@ -436,7 +446,7 @@ def total_loss(
     vector_beta: float = 1.0,
     **options: Any,
 ) -> dict[str, Tensor]:
-    """``l_vec L_vec + l_sem L_sem [+ l_e L_e] [+ l_proxy L_proxy]`` for a registered variant.
+    """``l_vec L_vec + l_sem (L_sem [+ L_amodal]) [+ l_e L_e] [+ l_proxy L_proxy]`` for a registered variant.
 
     Args:
         variant_name: registry name; its entry's ``extra_loss`` gives ``L_e``.
@@ -451,9 +461,12 @@ def total_loss(
         **options: passed to the extra loss (``u_d`` for ``pvnet-vc``,
             ``norm`` for ``cos-pvnet``).
 
+    With an ``amodal`` output, ``batch["amodal"]`` ``(B, C, H, W)`` bool is its
+    label and ``l_sem`` weighs its term too.
+
     Returns:
-        ``{"vec", "sem", ["e",] ["proxy",] "total"}`` scalar tensors (unweighted
-        terms and the weighted total).
+        ``{"vec", "sem", ["amodal",] ["e",] ["proxy",] "total"}`` scalar tensors
+        (unweighted terms and the weighted total).
     """
     entry = get_variant(variant_name)
     w = LossWeights.coerce(weights)
@@ -467,6 +480,14 @@ def total_loss(
     if w.l_proxy > 0:
         terms["proxy"] = proxy_voting_loss(single_out["vertex"], single_batch["keypoints_2d"], single_batch["mask"])
         total = total + w.l_proxy * terms["proxy"]
+    if "amodal" in outputs:  # the amodal mask weighs as the visible one
+        if "amodal" not in batch:
+            raise PvbenchError("the network predicts amodal masks, but the loss batch lacks 'amodal'")
+        if tuple(batch["amodal"].shape) != tuple(outputs["amodal"].shape):
+            raise PvbenchError(f"batch 'amodal' {tuple(batch['amodal'].shape)} "
+                               f"!= network 'amodal' {tuple(outputs['amodal'].shape)}")
+        terms["amodal"] = amodal_loss(outputs["amodal"], batch["amodal"])
+        total = total + w.l_sem * terms["amodal"]
     if entry.extra_loss is not None:
         terms["e"] = entry.extra_loss(single_out, single_batch, **options)
         total = total + w.l_e * terms["e"]

@@ -18,8 +18,14 @@
   normalises.
 * ``conf``   ``(B, KC, H, W)`` (variants with a confidence head only); channel
   ``K c + k`` is keypoint ``k`` of object ``c``.
+* ``amodal`` ``(B, C, H, W)`` logits (with ``NetConfig.amodal`` only): channel
+  ``c`` is object ``c``'s whole silhouette, its hidden parts included (BOP's
+  ``mask``, where ``seg`` learns ``mask_visib``); one sigmoid per object,
+  since the silhouettes of several objects overlap.
 
-The output channel layout of the head conv is ``[seg | vertex | conf]``.
+The output channel layout of the head conv is ``[seg | amodal | vertex | conf]``
+(``amodal`` only where configured, so a ``pvnet`` head's rows stay the leading
+rows of a ``pvnet-vc`` head of the same configuration).
 
 The variants built from it (and their options) are registered in
 :mod:`pvbench.pvnet.variants`.
@@ -69,6 +75,7 @@ class NetConfig:
         in_channels: image channels.
         backbone_weights: optional torchvision-layout ResNet-18 state dict
             file loaded into the encoder (width 1.0, 3 channels only).
+        amodal: also predict each object's amodal mask (the ``amodal`` output).
     """
 
     num_keypoints: int = 9
@@ -76,6 +83,7 @@ class NetConfig:
     num_classes: int = 1
     in_channels: int = 3
     backbone_weights: str | Path | None = None
+    amodal: bool = False
 
     def __post_init__(self) -> None:
         for name in ("num_keypoints", "num_classes", "in_channels"):
@@ -88,6 +96,8 @@ class NetConfig:
             raise PvbenchError(
                 f"network config 'width' must be a positive number, got {self.width!r}"
             )
+        if not isinstance(self.amodal, bool):
+            raise PvbenchError(f"network config 'amodal' must be true or false, got {self.amodal!r}")
 
     @classmethod
     def from_kwargs(cls, cfg: Mapping[str, Any]) -> NetConfig:
@@ -128,7 +138,10 @@ class VotingNet(nn.Module):
         self.conf_activation = conf_activation
         k, c = config.num_keypoints, config.num_classes
         self.num_keypoints, self.num_classes = k, c
-        self.split_sizes = [c + 1, 2 * k * c] + ([k * c] if conf_activation else [])
+        self.split_names = (["seg"] + (["amodal"] if config.amodal else []) + ["vertex"]
+                            + (["conf"] if conf_activation else []))
+        sizes = {"seg": c + 1, "amodal": c, "vertex": 2 * k * c, "conf": k * c}
+        self.split_sizes = [sizes[n] for n in self.split_names]
         self.encoder = ResNet18Encoder(config.width, config.in_channels)
         enc = self.encoder
         c_deep = scaled_channels(256, config.width)
@@ -177,20 +190,20 @@ class VotingNet(nn.Module):
             )
 
     def _split(self, raw: Tensor) -> dict[str, Tensor]:
-        """``(B, sum(split_sizes), H, W)`` -> ``{"seg", "vertex"[, "conf"]}``."""
-        parts = torch.split(raw, self.split_sizes, dim=1)
-        out = {"seg": parts[0], "vertex": parts[1]}
+        """``(B, sum(split_sizes), H, W)`` -> ``{"seg"[, "amodal"], "vertex"[, "conf"]}``."""
+        out = dict(zip(self.split_names, torch.split(raw, self.split_sizes, dim=1)))
         if self.conf_activation == "sigmoid":
-            out["conf"] = torch.sigmoid(parts[2])
+            out["conf"] = torch.sigmoid(out["conf"])
         elif self.conf_activation == "tanh":
-            out["conf"] = torch.tanh(parts[2])
+            out["conf"] = torch.tanh(out["conf"])
         return out
 
     def forward(self, image: Tensor) -> dict[str, Tensor]:
         """``(B, in_channels, H, W)`` -> dict.
 
-        ``seg`` ``(B, C+1, H, W)``, ``vertex`` ``(B, 2KC, H, W)`` and, with a
-        confidence head, ``conf`` ``(B, KC, H, W)``.
+        ``seg`` ``(B, C+1, H, W)``, ``vertex`` ``(B, 2KC, H, W)``, with a
+        confidence head ``conf`` ``(B, KC, H, W)``, and with ``amodal``
+        configured ``amodal`` ``(B, C, H, W)``.
         """
         self._check_input(image)
         if self.channels_last:

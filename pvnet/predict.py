@@ -109,6 +109,8 @@ def _split_object(outputs: dict, c: int, k: int, num_classes: int) -> dict:
         others = torch.cat([seg[: c + 1], seg[c + 2 :]], dim=0).amax(dim=0, keepdim=True)
         one = {"seg": torch.cat([others, seg[c + 1 : c + 2]], dim=0)}
     one["vertex"] = outputs["vertex"][0, 2 * k * c : 2 * k * (c + 1)]
+    if "amodal" in outputs:
+        one["amodal"] = outputs["amodal"][0, c]
     if "conf" in outputs:
         one["conf"] = outputs["conf"][0, k * c : k * (c + 1)]
     return one
@@ -176,6 +178,11 @@ class Predictor:
             other rotations, the pose kept whose silhouette agrees best with
             the predicted mask (:mod:`pvbench.pvnet.search`, settings
             ``search``). PnP's pose is kept in ``Prediction.R_pnp`` / ``t_pnp``.
+        refine_mask: the mask the refinements fit and score: ``"auto"`` (the
+            network's amodal mask where it predicts one, ``--amodal``, else its
+            visible mask), ``"visible"`` or ``"amodal"`` (refused for a network
+            without that output). An amodal mask's outline is the object's
+            whole outline, which an occluder does not cut.
 
     Two stages (:mod:`pvbench.pvnet.crops`): the first pass runs on the whole
     image at the model's input scale and votes with the main filter; each
@@ -194,7 +201,7 @@ class Predictor:
                  runtime: str = "torch", threads: int | None = None, precision: str = "fp32",
                  first_pass_scale: float | None = None, first_pass_mask: str = "all", refine: str = "none",
                  contour: ContourConfig = ContourConfig(), joint: JointConfig = JointConfig(),
-                 search: SearchConfig = SearchConfig()):
+                 search: SearchConfig = SearchConfig(), refine_mask: str = "auto"):
         from .export import is_onnx_file
 
         if runtime not in RUNTIMES:
@@ -253,6 +260,14 @@ class Predictor:
             raise PvbenchError(f"{checkpoint}: refine '{refine}' fits the outline of a second-pass crop's mask; it needs "
                                f"the two-stage pipeline of a model trained on object-centric crops (--object-crop)")
         self.refine, self.contour, self.joint, self.search = refine, contour, joint, search
+        outputs = exported["outputs"] if exported else getattr(self.model, "split_names", ())
+        if refine_mask not in REFINE_MASKS:
+            raise PvbenchError(f"unknown refine_mask {refine_mask!r}; known: {', '.join(REFINE_MASKS)}")
+        if refine_mask == "amodal" and "amodal" not in outputs:
+            raise PvbenchError(f"{checkpoint}: refine_mask 'amodal' needs a network that predicts amodal masks "
+                               f"(pvbench train --amodal)")
+        #: the refinements fit and score the amodal mask (else the visible one)
+        self.refine_amodal = "amodal" in outputs and refine_mask != "visible"
         self._surfaces: dict[int, np.ndarray] = {}
         #: the whole-image pass's input (the model's own scale unless ``first_pass_scale`` is given)
         self.first_input = self.meta.input
@@ -484,21 +499,27 @@ class Predictor:
             if self.refine != "none" and pose.R is not None and view.crop_to_image is not None:
                 ta = time.perf_counter()
                 mesh = self.models.mesh(ref.id)
-                seg = view.outputs["seg"].detach().float().cpu()
+                if self.refine_amodal:
+                    logit = view.outputs["amodal"].detach().float().cpu()
+                else:
+                    seg = view.outputs["seg"].detach().float().cpu()
+                    logit = seg[1] - seg[0]
                 to_view = invert_affine(view.crop_to_image)
                 if self.refine in ("joint", "search"):
-                    fit = fit_pose(pose.R, pose.t, camera.K, to_view, seg[1] - seg[0], mesh.vertices, mesh.faces,
+                    fit = fit_pose(pose.R, pose.t, camera.K, to_view, logit, mesh.vertices, mesh.faces,
                                    self.keypoints_3d[ref.id], kps, cov, self.contour, self.joint,
                                    self._surfaces[ref.id], self.pnp)
                     if self.refine == "search":
-                        fit = search_pose(fit, 1000 * (time.perf_counter() - ta), camera.K, to_view, seg[1] - seg[0],
+                        fit = search_pose(fit, 1000 * (time.perf_counter() - ta), camera.K, to_view, logit,
                                           mesh.vertices, mesh.faces, self.keypoints_3d[ref.id], kps, cov,
-                                          self.contour, self.joint, self._surfaces[ref.id], self.pnp, self.search)
+                                          self.contour, self.joint, self._surfaces[ref.id], self.pnp, self.search,
+                                          self.refine_amodal)
                     R_fit = fit.R
                 else:
-                    fit = fit_translation(pose.R, pose.t, camera.K, to_view, seg[1] - seg[0],
+                    fit = fit_translation(pose.R, pose.t, camera.K, to_view, logit,
                                           mesh.vertices, mesh.faces, self.contour)
-                t_fit, refinement, t_refine = fit.t, {"kind": self.refine, **fit.as_dict()}, 1000 * (time.perf_counter() - ta)
+                refinement = {"kind": self.refine, **({"mask": "amodal"} if self.refine_amodal else {}), **fit.as_dict()}
+                t_fit, t_refine = fit.t, 1000 * (time.perf_counter() - ta)
             out.append(Prediction(
                 ref.name, ref.id, bool(pose.ok), pose.reason if not pose.ok else "", R_fit, t_fit, kps, cov,
                 mask_np, {**shared, "voting": t_vote, "pnp": t_pnp, **self._refine_time(t_refine)},
@@ -561,6 +582,8 @@ def _crop_placement(mask: np.ndarray, valid: np.ndarray, keypoints: np.ndarray, 
 PIPELINES = ("auto", "two-stage", "full")
 #: which object pixels of a two-stage model's whole-image pass place its crop
 FIRST_PASS_MASKS = ("all", "largest", "voted", "verified")
+#: the masks the refinements can fit (:class:`Predictor`'s ``refine_mask``)
+REFINE_MASKS = ("auto", "visible", "amodal")
 
 
 def mask_regions(mask: torch.Tensor, limit: int) -> list[torch.Tensor]:

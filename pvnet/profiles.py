@@ -164,6 +164,11 @@ class Profile:
         proxy_weight: weight of the proxy voting loss
             (:func:`pvbench.pvnet.losses.proxy_voting_loss`, per keypoint
             under "channel-mean"; 0: off, as in both papers).
+        amodal: the network also predicts each object's amodal mask, its
+            hidden parts included (:class:`~pvbench.pvnet.networks.NetConfig`'s
+            ``amodal``, learnt from the datasets' ``mask``; the rotation search
+            then compares its candidates' silhouettes with it). Neither paper
+            has it; off by default.
         source: where the settings come from.
     """
 
@@ -196,6 +201,7 @@ class Profile:
     ema_decay: float = 0.0
     vector_beta: float = 1.0
     proxy_weight: float = 0.0
+    amodal: bool = False
     source: str = ""
 
     def __post_init__(self) -> None:
@@ -242,6 +248,8 @@ class Profile:
             raise self._fail(f"vector_beta must be positive, got {self.vector_beta!r}")
         if not (self.proxy_weight >= 0 and math.isfinite(self.proxy_weight)):
             raise self._fail(f"proxy_weight must be >= 0, got {self.proxy_weight!r}")
+        if not isinstance(self.amodal, bool):
+            raise self._fail(f"amodal must be true or false, got {self.amodal!r}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise self._fail(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
         if self.num_workers < 0 or self.warmup_steps < 0 or self.checkpoint_every < 0:

@@ -25,7 +25,7 @@ from .profiles import Profile
 __all__ = ["LOSS_TERMS", "mean_terms", "read_log", "rewrite_log", "write_description"]
 
 #: The loss terms a record may hold, in log order.
-LOSS_TERMS = ("total", "vec", "sem", "e", "proxy")
+LOSS_TERMS = ("total", "vec", "sem", "amodal", "e", "proxy")
 
 
 def read_log(path: Path, up_to: int | None = None) -> list[dict[str, Any]]:

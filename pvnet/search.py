@@ -31,6 +31,13 @@ render-and-compare refiners test pose hypotheses against the image:
 The joint fit's pose stands whenever it scores best; :class:`SearchFit`
 says which pose was kept and carries the joint fit, which ``pvbench
 evaluate`` also scores (rows ``:joint``).
+
+**With an amodal mask** (``amodal=True``: ``logit`` is a network's
+prediction of the object's whole silhouette, its hidden parts included, from
+a model trained with ``--amodal``), silhouette outside the mask is no longer
+excused as occlusion: the screen and the choice weigh it by
+``amodal_screen_extra_weight`` and ``amodal_extra_weight``, and the fits follow
+that mask's outline, which an occluder does not cut.
 """
 
 from __future__ import annotations
@@ -64,6 +71,8 @@ class SearchConfig:
         screen_extra_weight: weight of the silhouette outside the mask when screening.
         extra_weight: the same weight when choosing between the fitted poses.
         keypoint_weight: weight of ``log(1 + keypoint term)`` when choosing.
+        amodal_screen_extra_weight, amodal_extra_weight: the two weights of the silhouette outside the mask
+            when the mask is amodal.
     """
 
     axes: int = 30
@@ -72,6 +81,8 @@ class SearchConfig:
     screen_extra_weight: float = 0.3
     extra_weight: float = 1.0
     keypoint_weight: float = 0.01
+    amodal_screen_extra_weight: float = 1.0
+    amodal_extra_weight: float = 1.0
 
     def __post_init__(self):
         angles = tuple(self.angles_deg)
@@ -79,7 +90,9 @@ class SearchConfig:
               "angles_deg": len(angles) >= 1 and all(0 < a <= 180 for a in angles),
               "starts": isinstance(self.starts, int) and 1 <= self.starts <= 1 + self.axes * len(angles),
               "screen_extra_weight": self.screen_extra_weight >= 0, "extra_weight": self.extra_weight >= 0,
-              "keypoint_weight": self.keypoint_weight >= 0}
+              "keypoint_weight": self.keypoint_weight >= 0,
+              "amodal_screen_extra_weight": self.amodal_screen_extra_weight >= 0,
+              "amodal_extra_weight": self.amodal_extra_weight >= 0}
         bad = [n for n, good in ok.items() if not good]
         if bad:
             raise PvbenchError(f"rotation search: bad {', '.join(f'{n}={getattr(self, n)!r}' for n in bad)} "
@@ -177,9 +190,10 @@ def search_pose(joint: JointFit, joint_ms: float, K: np.ndarray, image_to_view: 
                 keypoints_3d: np.ndarray, keypoints_2d: np.ndarray, cov: np.ndarray,
                 contour: ContourConfig = ContourConfig(), joint_config: JointConfig = JointConfig(),
                 surface: np.ndarray | None = None, pnp: PnPConfig = PnPConfig(),
-                config: SearchConfig = SearchConfig()) -> SearchFit:
+                config: SearchConfig = SearchConfig(), amodal: bool = False) -> SearchFit:
     """The joint fit's pose, or a pose from a wider rotation search that the predicted mask prefers (module
-    docstring). Arguments as :func:`pvbench.pvnet.joint.fit_pose`'s, with ``joint`` its outcome."""
+    docstring). Arguments as :func:`pvbench.pvnet.joint.fit_pose`'s, with ``joint`` its outcome; ``amodal``:
+    ``logit`` is an amodal mask's."""
     R0, t0 = np.asarray(joint.R, np.float64), np.asarray(joint.t, np.float64)
 
     def stand(reason: str, score=float("nan"), candidates=()) -> SearchFit:
@@ -217,8 +231,11 @@ def search_pose(joint: JointFit, joint_ms: float, K: np.ndarray, image_to_view: 
         return (float((M & ~S).sum()) / n_mask, float((S & ~M).sum()) / max(int(S.sum()), 1),
                 float((r ** 2).sum(1).mean()))
 
+    extra_weight = config.amodal_extra_weight if amodal else config.extra_weight
+    screen_extra_weight = config.amodal_screen_extra_weight if amodal else config.screen_extra_weight
+
     def choice(p: tuple[float, float, float]) -> float:
-        return p[0] + config.extra_weight * p[1] + config.keypoint_weight * np.log1p(p[2])
+        return p[0] + extra_weight * p[1] + config.keypoint_weight * np.log1p(p[2])
 
     offsets = rotation_offsets(config)
     screened = []
@@ -228,7 +245,7 @@ def search_pose(joint: JointFit, joint_ms: float, K: np.ndarray, image_to_view: 
         if not (np.all(np.isfinite(t)) and t[2] > 0.05 * t0[2]):
             continue
         miss, extra, _ = parts(R, t, screen=True)
-        screened.append((miss + config.screen_extra_weight * extra, i, R, t))
+        screened.append((miss + screen_extra_weight * extra, i, R, t))
     screened.sort(key=lambda s: s[0])
     wide = JointConfig(**{**asdict(joint_config), "max_rotation_deg": 180.0})
     candidates = []

@@ -80,13 +80,18 @@ def init_from(model: nn.Module, path: Path, *, objects: Sequence[str], num_keypo
     """Copy a checkpoint's weights into ``model``; the head's leading rows when it is larger.
 
     Every tensor but ``head.*`` must match by name and shape; the head's output
-    rows are ``[seg | vertex | conf]``, so a ``pvnet`` head's rows are the first
-    rows of a ``pvnet-vc`` head and are copied, the rest keep their fresh init.
+    rows are ``[seg | amodal | vertex | conf]``, so a ``pvnet`` head's rows are the first
+    rows of a ``pvnet-vc`` head of the same ``amodal`` setting and are copied, the
+    rest keep their fresh init.
 
     Returns:
         the checkpoint's metadata.
     """
     loaded = load_checkpoint(path, objects=list(objects), num_classes=len(objects), num_keypoints=num_keypoints)
+    theirs, ours = bool(loaded.meta.model_config.get("amodal", False)), bool(getattr(model.config, "amodal", False))
+    if theirs != ours:  # the head's rows would not line up
+        raise PvbenchError(f"{loaded.path}: its network {'predicts' if theirs else 'does not predict'} amodal masks "
+                           f"and this one {'does' if ours else 'does not'}; train both with the same --amodal setting")
     own = model.state_dict()
     body = {k: v for k, v in loaded.model_state.items() if not k.startswith("head.")}
     own_body = {k for k in own if not k.startswith("head.")}

@@ -413,7 +413,7 @@ def _setup(opts: TrainOptions) -> _Setup:
     crop_spec = CropSpec(profile.object_crop, profile.object_fraction) if profile.object_crop else None
     dataset = PoseDataset(
         source, obj_ids, spec, profile.crop, profile.augment, num_keypoints=opts.num_keypoints,
-        seed=opts.seed, with_vertex=False, cache=profile.cache_images, object_crop=crop_spec,
+        seed=opts.seed, with_vertex=False, cache=profile.cache_images, object_crop=crop_spec, amodal=profile.amodal,
     )
     if crop_spec is not None:
         # the first (whole-image) pass runs at the scale that gives the training objects their crop size
@@ -429,7 +429,8 @@ def _setup(opts: TrainOptions) -> _Setup:
         data_info = {"root": str(source.root.resolve()), "split": source.split,
                      "manifest_hash": manifest_hash(source.root), "images": len(dataset)}
     model_config = {"num_keypoints": opts.num_keypoints, "width": profile.width, "num_classes": len(obj_ids),
-                    **{k: list(v) if isinstance(v, tuple) else v for k, v in profile.model_options}}
+                    **{k: list(v) if isinstance(v, tuple) else v for k, v in profile.model_options},
+                    **({"amodal": True} if profile.amodal else {})}
     loss_options = _loss_options(opts.variant, spec)
     loss_weights = loss_weights_for(profile, opts.num_keypoints)
     init_info, backbone = _weight_files(opts)

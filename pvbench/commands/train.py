@@ -81,6 +81,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--vector-beta", type=float, help="smooth-L1 transition of the vector loss (1: PVNet's)")
     g.add_argument("--proxy-weight", type=float, metavar="W",
                    help="add the proxy voting loss (keypoint-to-ray distance, px) with this weight (0: off)")
+    g.add_argument("--amodal", action=argparse.BooleanOptionalAction, default=None,
+                   help="also predict each object's amodal mask (hidden parts included), which the rotation search "
+                        "then compares its candidates with (off in every profile)")
     g.add_argument("--ema", type=float, metavar="DECAY", help="use an exponential moving average of the weights (0: off)")
     g.add_argument("--lr-schedule", choices=("step", "cosine", "constant"))
     g.add_argument("--amp", choices=("none", "bf16", "auto"),
@@ -190,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
         "width": args.width, "input_scale": args.input_scale, "crop": args.crop,
         "lr_schedule": args.lr_schedule, "amp": args.amp,
         "object_crop": args.object_crop, "object_fraction": args.object_fraction, "ema_decay": args.ema, "vector_beta": args.vector_beta,
-        "proxy_weight": args.proxy_weight, "crop_scale_range": _crop_jitter(args.crop_jitter),
+        "proxy_weight": args.proxy_weight, "amodal": args.amodal, "crop_scale_range": _crop_jitter(args.crop_jitter),
         "encoder": None if args.encoder is None else ("" if args.encoder == "none" else args.encoder),
     }
     if args.object_crop and args.crop is None:

@@ -1,0 +1,201 @@
+"""The amodal mask (``--amodal``): the network's extra output, its labels, its loss, training, and the rotation
+search scoring against it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pvbench.dataset.reader import BopDataset
+from pvbench.dataset.synthetic import make_dataset
+from pvbench.errors import PvbenchError
+from pvbench.geometry.rotations import axis_angle_to_matrix
+from pvbench.pvnet.checkpoint import CHECKPOINT_FILE, LOG_FILE, MODEL_JSON, load_model
+from pvbench.pvnet.augment import AugmentConfig
+from pvbench.pvnet.crops import CropSpec
+from pvbench.pvnet.data import InputSpec, PoseDataset, resize_bit_masks
+from pvbench.pvnet.joint import JointConfig, fit_pose, surface_points
+from pvbench.pvnet.losses import LossWeights, total_loss
+from pvbench.pvnet.predict import Predictor
+from pvbench.pvnet.registry import create_model
+from pvbench.pvnet.search import SearchConfig, search_pose
+from pvbench.pvnet.train import TrainOptions, train
+
+from test_contour import K, _scene
+from test_joint import _angle, _project
+
+DUCK = 9
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory, models) -> Path:
+    root = tmp_path_factory.mktemp("amodal_duck")
+    make_dataset(root, models, [DUCK], n_images=12, seed=5)  # each target has a 30x40 block hidden
+    return root
+
+
+def test_the_network_adds_one_amodal_channel_per_object_before_the_vectors() -> None:
+    torch.manual_seed(0)
+    plain = create_model("pvnet-vc", width=0.25, num_keypoints=9).eval()
+    net = create_model("pvnet-vc", width=0.25, num_keypoints=9, num_classes=2, amodal=True).eval()
+    assert net.split_names == ["seg", "amodal", "vertex", "conf"] and net.split_sizes == [3, 2, 36, 18]
+    out = net(torch.zeros(1, 3, 32, 48))
+    assert {k: tuple(v.shape) for k, v in out.items()} == {
+        "seg": (1, 3, 32, 48), "amodal": (1, 2, 32, 48), "vertex": (1, 36, 32, 48), "conf": (1, 18, 32, 48)}
+    assert plain.split_names == ["seg", "vertex", "conf"] and "amodal" not in plain(torch.zeros(1, 3, 32, 48))
+    # the head still reads at least as many channels as it writes
+    assert net.head.in_channels >= max(32, sum(net.split_sizes))
+    with pytest.raises(PvbenchError, match="'amodal' must be true or false"):
+        create_model("pvnet", width=0.25, amodal="yes")
+
+
+def test_the_dataset_s_amodal_label_is_the_whole_silhouette_warped_as_the_image(data: Path, models) -> None:
+    source = BopDataset(data, "train")
+    crop = CropSpec(64, 0.6)
+    ds = PoseDataset(source, [DUCK], InputSpec(0.5), None, None, seed=1, object_crop=crop, amodal=True)
+    flat = PoseDataset(source, [DUCK], InputSpec(0.5), None, None, seed=1, object_crop=crop)
+    hidden = 0
+    for i in range(len(ds)):
+        s, p = ds[i], flat[i]
+        assert set(s) == set(p) | {"amodal"} and s["amodal"].shape == (1, 64, 64) and s["amodal"].dtype == torch.bool
+        assert torch.equal(s["mask"], p["mask"]) and torch.equal(s["image"], p["image"])  # nothing else changes
+        a, v = s["amodal"][0], s["mask"]
+        assert bool((a | ~v).all())  # every visible pixel is in the amodal mask
+        hidden += int((a & ~v).sum())
+    assert hidden > 100  # the hidden blocks are in it
+    # the whole image at the input scale, augmented: the same warp as the visible mask's
+    assert AugmentConfig().enabled
+    aug = PoseDataset(source, [DUCK], InputSpec(0.5), (64, 64), AugmentConfig(), seed=2, amodal=True)
+    for i in range(4):
+        s = aug[i]
+        assert s["amodal"].shape == (1, 64, 64) and bool((s["amodal"][0] | ~s["mask"]).all())
+    # several objects' masks overlap: kept as bits, each resized on its own
+    bits = np.zeros((40, 40), np.uint8)
+    bits[:20, :30] |= 1
+    bits[10:, 10:] |= 2
+    small = resize_bit_masks(bits, (20, 20), 2)
+    assert small[2, 2] == 1 and small[15, 15] == 2 and small[7, 7] == 3 and small[15, 2] == 0
+    with pytest.raises(PvbenchError, match="at most 8 objects"):
+        PoseDataset(source, list(range(1, 10)), InputSpec(0.5), amodal=True)
+
+
+def test_the_loss_learns_the_amodal_mask_and_checks_its_label() -> None:
+    torch.manual_seed(0)
+    b, h, w = 2, 16, 16
+    mask = torch.zeros(b, h, w, dtype=torch.bool)
+    mask[:, 4:10, 4:10] = True
+    amodal = mask.clone()
+    amodal[:, 4:12, 4:12] = True
+    batch = {"mask": mask, "vertex": torch.zeros(b, 18, h, w), "keypoints_2d": torch.zeros(b, 9, 2), "amodal": amodal[:, None]}
+    out = {"seg": torch.zeros(b, 2, h, w), "vertex": torch.zeros(b, 18, h, w), "amodal": torch.zeros(b, 1, h, w)}
+    terms = total_loss("pvnet", out, batch)
+    assert abs(float(terms["amodal"]) - float(np.log(2))) < 1e-6  # logits 0: log 2 per pixel
+    w = LossWeights()  # the amodal term weighs as the visible mask's
+    assert torch.isclose(terms["total"], w.l_vec * terms["vec"] + w.l_sem * (terms["sem"] + terms["amodal"]))
+    good = {**out, "amodal": torch.where(amodal[:, None], 8.0, -8.0)}
+    assert float(total_loss("pvnet", good, batch)["amodal"]) < 1e-3
+    with pytest.raises(PvbenchError, match="lacks 'amodal'"):
+        total_loss("pvnet", out, {k: v for k, v in batch.items() if k != "amodal"})
+    with pytest.raises(PvbenchError, match="batch 'amodal'"):
+        total_loss("pvnet", out, {**batch, "amodal": amodal})
+
+
+def _opts(data: Path, out: Path, variant: str = "pvnet", **kw) -> TrainOptions:
+    overrides = {"steps": 3, "batch_size": 4, "crop": (32, 32), **kw.pop("overrides", {})}
+    return TrainOptions(variant=variant, objects=("duck",), data=data, profile="tiny", out=out,
+                        overrides=overrides, progress=False, **kw)
+
+
+def test_training_with_amodal_records_it_and_the_last_layer_carries_it_over(data: Path, tmp_path: Path) -> None:
+    out = tmp_path / "pvnet"
+    train(_opts(data, out, overrides={"amodal": True}))
+    log = [json.loads(line) for line in (out / LOG_FILE).read_text().splitlines()]
+    assert all("amodal" in r and np.isfinite(r["amodal"]) for r in log)
+    meta = json.loads((out / MODEL_JSON).read_text())
+    assert meta["model_config"]["amodal"] is True
+    model, _ = load_model(out / CHECKPOINT_FILE)
+    assert "amodal" in model(torch.zeros(1, 3, 32, 32))
+    vc = tmp_path / "vc"
+    train(_opts(data, vc, variant="pvnet-vc", strategy="vc-head", init_from=out / CHECKPOINT_FILE,
+                overrides={"amodal": True}))
+    head = torch.load(out / CHECKPOINT_FILE, weights_only=True)["model"]["head.weight"]
+    vc_model, _ = load_model(vc / CHECKPOINT_FILE)
+    assert vc_model.split_names == ["seg", "amodal", "vertex", "conf"]
+    assert vc_model.head.weight.shape[0] == head.shape[0] + 9
+    with pytest.raises(PvbenchError, match="predicts amodal masks and this one does not"):
+        train(_opts(data, tmp_path / "vc-plain", variant="pvnet-vc", strategy="vc-head", init_from=out / CHECKPOINT_FILE))
+    # the predictor fits and scores the amodal mask by default, the visible one on request
+    crops = tmp_path / "crops"
+    train(_opts(data, crops, overrides={"amodal": True, "object_crop": 32, "crop": (32, 32)}))
+    ds = BopDataset(data, "train")
+    lab = ds.labels[0]
+    rgb = ds.load(lab, depth=False).rgb
+    for mask, key in (("auto", "amodal"), ("amodal", "amodal"), ("visible", None)):
+        predictor = Predictor(crops, device="cpu", refine="search", refine_mask=mask)
+        assert predictor.refine_amodal == (key is not None)
+        pred = predictor.predict(rgb, lab.camera)[0]
+        if pred.refinement is not None:
+            assert pred.refinement.get("mask") == key
+    with pytest.raises(PvbenchError, match="unknown refine_mask 'outline'"):
+        Predictor(crops, device="cpu", refine_mask="outline")
+    # a run without it is the run it always was: no amodal term, no model-config key
+    plain = tmp_path / "plain"
+    train(_opts(data, plain))
+    assert "amodal" not in json.loads((plain / LOG_FILE).read_text().splitlines()[0])
+    assert "amodal" not in json.loads((plain / MODEL_JSON).read_text())["model_config"]
+    with pytest.raises(PvbenchError, match="refine_mask 'amodal' needs a network that predicts amodal masks"):
+        Predictor(plain, device="cpu", refine_mask="amodal")
+
+
+def _occluded(duck, t_true):
+    """The synthetic crop with the duck's right half hidden: (R, view map, visible logit, amodal logit)."""
+    R, m, logit = _scene(duck, t_true)
+    visible = logit.copy()
+    cols = np.nonzero((logit > 0).any(0))[0]
+    visible[:, (cols.min() + cols.max()) // 2:] = -1.0
+    return R, m, visible, logit
+
+
+@pytest.mark.parametrize("axis,deg", [((1.0, 0.3, 0.0), 60.0), ((0.0, 1.0, 0.2), 90.0)])
+def test_the_search_on_the_amodal_mask_is_not_misled_by_the_occluder_s_edge(duck, duck_keypoints, axis, deg) -> None:
+    """Half the duck hidden, its keypoints exact, the joint fit held far off: fitted and scored on the amodal
+    mask, the search lands on the truth; on the visible half (whose cut edge the outline term follows) it does
+    not get as close."""
+    t_true = np.array([0.01, 0.0, 0.8])
+    R, m, visible, amodal = _occluded(duck, t_true)
+    V, F, _ = duck
+    surface = surface_points(V, F, 8000)
+    uv = _project(R, t_true, duck_keypoints)
+    cov = np.tile(np.eye(2) * 4.0, (len(duck_keypoints), 1, 1))
+    R_off = axis_angle_to_matrix(np.array(axis), np.radians(deg)) @ R
+    held = JointConfig(max_rotation_deg=1.0)
+    fits = {}
+    for name, logit in (("amodal", amodal), ("visible", visible)):
+        stuck = fit_pose(R_off, t_true, K, m, logit, V, F, duck_keypoints, uv, cov, config=held, surface=surface)
+        fits[name] = search_pose(stuck, 1.0, K, m, logit, V, F, duck_keypoints, uv, cov, surface=surface,
+                                 amodal=name == "amodal")
+    a, v = fits["amodal"], fits["visible"]
+    assert a.accepted and _angle(a.R, R) < 2.5 and np.linalg.norm(a.t - t_true) < 0.003
+    assert _angle(v.R, R) > _angle(a.R, R) + 2 and np.linalg.norm(v.t - t_true) > np.linalg.norm(a.t - t_true)
+
+
+def test_the_amodal_weights_are_the_search_s_own(duck, duck_keypoints) -> None:
+    t_true = np.array([0.0, 0.0, 0.8])
+    R, m, _, amodal = _occluded(duck, t_true)
+    V, F, _ = duck
+    uv = _project(R, t_true, duck_keypoints)
+    cov = np.tile(np.eye(2), (len(duck_keypoints), 1, 1))
+    joint = fit_pose(R, t_true, K, m, amodal, V, F, duck_keypoints, uv, cov)
+    base = search_pose(joint, 1.0, K, m, amodal, V, F, duck_keypoints, uv, cov, amodal=True)
+    for c in base.candidates:
+        assert abs(c["score"] - (c["miss"] + 1.0 * c["extra"] + 0.01 * np.log1p(c["keypoints"]))) < 1e-12
+    heavy = search_pose(joint, 1.0, K, m, amodal, V, F, duck_keypoints, uv, cov, amodal=True,
+                        config=SearchConfig(amodal_extra_weight=3.0, extra_weight=0.0))
+    first, again = base.candidates[0], heavy.candidates[0]  # the joint fit's pose: the same parts, scored otherwise
+    assert again["miss"] == first["miss"] and abs(again["score"] - (first["score"] + 2.0 * first["extra"])) < 1e-12
+    with pytest.raises(PvbenchError, match="amodal_extra_weight=-1"):
+        SearchConfig(amodal_extra_weight=-1.0)
