@@ -316,7 +316,8 @@ class Predictor:
         (None: the predictor's own ``refine``; ``"none"``: PnP's poses; ``"contour"`` under ``joint``: the
         joint fit's first stage)."""
         stage = self.refine if stage is None else stage
-        label = method_label(self.meta.variant, str(self.meta.train_config.get("strategy", "full")), pixel_filter)
+        label = method_label(self.meta.variant, str(self.meta.train_config.get("strategy", "full")), pixel_filter,
+                             bool(self.meta.model_config.get("amodal", False)))
         own = "two-stage" if self.meta.train_config.get("object_crop") else "full"
         label = label if self.pipeline == own else f"{label}:{self.pipeline}"
         if self.first_input.input_scale != self.meta.input.input_scale:
@@ -325,6 +326,8 @@ class Predictor:
             label += f":first-{self.first_pass_mask}"
         if stage != "none":
             label += f":{stage}"
+            if self.meta.model_config.get("amodal") and not self.refine_amodal:
+                label += ":visible-mask"  # an amodal network's refinements on its visible mask
         if self.runtime == "onnx":
             label += ":onnx-int8" if self.model.metadata.get("int8") else ":onnx"
         elif self.precision == "bf16":
@@ -598,15 +601,18 @@ def mask_regions(mask: torch.Tensor, limit: int) -> list[torch.Tensor]:
     return [torch.from_numpy(labels == i).to(mask.device) for i in order]
 
 
-def method_label(variant: str, strategy: str, pixel_filter: str) -> str:
+def method_label(variant: str, strategy: str, pixel_filter: str, amodal: bool = False) -> str:
     """``variant``, plus ``+strategy`` when trained otherwise than the variant's own
     way (``pvnet+vc-head``: the control that gets pvnet-vc's extra last-layer
-    training), plus ``/filter`` when voting with another filter than the
+    training), plus ``+amodal`` for a network that also predicts amodal masks
+    (``--amodal``), plus ``/filter`` when voting with another filter than the
     variant's own (``pvnet-vc/plain``)."""
     from .registry import get_variant
 
     entry = get_variant(variant)
     label = variant if strategy == entry.strategy else f"{variant}+{strategy}"
+    if amodal:
+        label += "+amodal"
     own = get_pixel_filter(variant).name
     return label if pixel_filter == own else f"{label}/{pixel_filter}"
 

@@ -140,6 +140,9 @@ def test_training_with_amodal_records_it_and_the_last_layer_carries_it_over(data
         pred = predictor.predict(rgb, lab.camera)[0]
         if pred.refinement is not None:
             assert pred.refinement.get("mask") == key
+        # the rows say which network and which mask: the amodal network's, refined on its visible mask apart
+        assert predictor.label_for("plain", "none") == "pvnet+amodal"
+        assert predictor.label == ("pvnet+amodal:search" if key else "pvnet+amodal:search:visible-mask")
     with pytest.raises(PvbenchError, match="unknown refine_mask 'outline'"):
         Predictor(crops, device="cpu", refine_mask="outline")
     # a run without it is the run it always was: no amodal term, no model-config key
