@@ -153,7 +153,7 @@ def _check_filters(pixel_filter: str | None, also: Sequence[str]) -> tuple[str |
 
 def _predictors(folder: Path, device: str | None, pixel_filter: str | None, also: tuple[str, ...],
                 pipeline: str = "auto", first_pass_mask: str = "all", refine: str = "none",
-                refine_mask: str = "auto") -> list:
+                choice_mask: str = "auto") -> list:
     """The model's predictor: its own filter (or ``pixel_filter``), plus the ablation filters it supports,
     all voting on one network run per image.
 
@@ -163,17 +163,17 @@ def _predictors(folder: Path, device: str | None, pixel_filter: str | None, also
     ckpt = folder / "checkpoint.pt"
     stamp = (ckpt.stat().st_mtime_ns, ckpt.stat().st_size) if ckpt.is_file() else None
     return [_predictor(folder.resolve(), stamp, device, pixel_filter, also, pipeline, first_pass_mask, refine,
-                       refine_mask)]
+                       choice_mask)]
 
 
 @functools.lru_cache(maxsize=8)
 def _predictor(folder: Path, stamp: tuple[int, int] | None, device: str | None, pixel_filter: str | None,
                also: tuple[str, ...], pipeline: str, first_pass_mask: str, refine: str = "none",
-               refine_mask: str = "auto"):
+               choice_mask: str = "auto"):
     from pvbench.pvnet.predict import Predictor
 
     return Predictor(folder, device=device, pixel_filter=pixel_filter, also_filters=also, pipeline=pipeline,
-                     first_pass_mask=first_pass_mask, refine=refine, refine_mask=refine_mask)
+                     first_pass_mask=first_pass_mask, refine=refine, choice_mask=choice_mask)
 
 
 def _scene_available(scene: str) -> bool:
@@ -220,7 +220,7 @@ def evaluate_protocols(
     pipeline: str = "auto",
     first_pass_mask: str = "all",
     refine: str = "none",
-    refine_mask: str = "auto",
+    choice_mask: str = "auto",
     also_filters: Sequence[str] = ("plain",),
     executor: str = "local",
     ray_address: str | None = None,
@@ -269,10 +269,10 @@ def evaluate_protocols(
             by the predicted mask (:mod:`pvbench.pvnet.search`), rows
             ``:search``, with ``:joint``, ``:contour`` and PnP's rows beside
             it. A model without the two-stage pipeline is refused.
-        refine_mask: the mask the refinements fit: ``"auto"`` (a network's
-            amodal mask where it predicts one, else its visible mask),
-            ``"visible"`` (an amodal network's refined rows then labelled
-            ``:visible-mask``) or ``"amodal"``.
+        choice_mask: the mask the rotation search chooses by: ``"auto"`` (a
+            network's amodal mask where it predicts one, else its visible
+            mask), ``"visible"`` (an amodal network's search rows then
+            labelled ``:visible-choice``) or ``"amodal"``.
         executor, ray_address: ``"ray"`` scores each model and the oracle on
             each protocol and object as one Ray task (on the cluster at
             ``ray_address``, or a local instance with ``workers`` CPUs); the
@@ -328,12 +328,12 @@ def evaluate_protocols(
 
     if refine not in REFINEMENTS:
         raise PvbenchError(f"--refine must be one of {', '.join(REFINEMENTS)}, got {refine!r}")
-    from pvbench.pvnet.predict import REFINE_MASKS
+    from pvbench.pvnet.predict import CHOICE_MASKS
 
-    if refine_mask not in REFINE_MASKS:
-        raise PvbenchError(f"--refine-mask must be one of {', '.join(REFINE_MASKS)}, got {refine_mask!r}")
+    if choice_mask not in CHOICE_MASKS:
+        raise PvbenchError(f"--choice-mask must be one of {', '.join(CHOICE_MASKS)}, got {choice_mask!r}")
     kw = dict(count=count, out=out, device=device, overlays=overlays, filters=filters, pipeline=pipeline,
-              first_pass_mask=first_pass_mask, refine=refine, refine_mask=refine_mask)
+              first_pass_mask=first_pass_mask, refine=refine, choice_mask=choice_mask)
     units = _units(jobs, oracle)
     partial = out / PARTIAL_DIR
     data_stamps: dict[tuple[str, str], list] = {}  # each test set's files hashed once, whatever its units
@@ -479,7 +479,7 @@ def _unit_file(job: _Job, model: tuple[str, str, Path] | None, kw: dict, data: l
         "model": None if model is None else [model[0], model[1], str(Path(model[2]).resolve()),
                                              _stamps([*Path(model[2]).glob("*.json"), *Path(model[2]).glob("*.pt")])],
         "settings": {k: kw[k] for k in ("count", "device", "overlays", "filters", "pipeline", "first_pass_mask",
-                                        "refine", "refine_mask")},
+                                        "refine", "choice_mask")},
     }
     key = hashlib.sha1(json.dumps(identity, sort_keys=True, default=str).encode()).hexdigest()[:16]
     return f"{job.protocol}-obj{job.obj_id}-{'oracle' if model is None else model[1]}-{key}.pkl"
@@ -512,7 +512,7 @@ def _read_unit(path: Path, notes: list[str]) -> list[dict] | None:
 
 def _run_job(job: _Job, model: tuple[str, str, Path] | None, *, oracle: bool, count: int | None, out: Path,
              device: str | None, overlays: int, filters: tuple[str | None, tuple[str, ...]], pipeline: str,
-             first_pass_mask: str = "all", refine: str = "none", refine_mask: str = "auto", progress: bool = True,
+             first_pass_mask: str = "all", refine: str = "none", choice_mask: str = "auto", progress: bool = True,
              save_to: Path | None = None) -> list[dict]:
     """The rows of ``job``: every one of its models (``model`` None) or that one model, and the oracle if asked;
     also saved to ``save_to`` when given (a unit that an interrupted run can resume)."""
@@ -523,7 +523,7 @@ def _run_job(job: _Job, model: tuple[str, str, Path] | None, *, oracle: bool, co
     chosen = job.models if model is None else (model,)
     predictors = [(variant, name, p) for variant, name, folder in chosen
                   for p in _predictors(folder, device, *filters, pipeline=pipeline, first_pass_mask=first_pass_mask,
-                                       refine=refine, refine_mask=refine_mask)]
+                                       refine=refine, choice_mask=choice_mask)]
     rows = evaluate(data, job.obj_id, job.protocol, predictors, oracle=oracle, count=count, results_dir=out,
                     overlays=overlays, reference=job.reference, progress=progress)
     if save_to is not None:

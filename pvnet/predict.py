@@ -178,11 +178,11 @@ class Predictor:
             other rotations, the pose kept whose silhouette agrees best with
             the predicted mask (:mod:`pvbench.pvnet.search`, settings
             ``search``). PnP's pose is kept in ``Prediction.R_pnp`` / ``t_pnp``.
-        refine_mask: the mask the refinements fit and score: ``"auto"`` (the
-            network's amodal mask where it predicts one, ``--amodal``, else its
-            visible mask), ``"visible"`` or ``"amodal"`` (refused for a network
-            without that output). An amodal mask's outline is the object's
-            whole outline, which an occluder does not cut.
+        choice_mask: the mask the rotation search's choice scores its candidates
+            against: ``"auto"`` (the network's amodal mask where it predicts one,
+            ``--amodal``, else its visible mask), ``"visible"`` or ``"amodal"``
+            (refused for a network without that output). The fits always follow
+            the visible mask's outline.
 
     Two stages (:mod:`pvbench.pvnet.crops`): the first pass runs on the whole
     image at the model's input scale and votes with the main filter; each
@@ -201,7 +201,7 @@ class Predictor:
                  runtime: str = "torch", threads: int | None = None, precision: str = "fp32",
                  first_pass_scale: float | None = None, first_pass_mask: str = "all", refine: str = "none",
                  contour: ContourConfig = ContourConfig(), joint: JointConfig = JointConfig(),
-                 search: SearchConfig = SearchConfig(), refine_mask: str = "auto"):
+                 search: SearchConfig = SearchConfig(), choice_mask: str = "auto"):
         from .export import is_onnx_file
 
         if runtime not in RUNTIMES:
@@ -261,13 +261,13 @@ class Predictor:
                                f"the two-stage pipeline of a model trained on object-centric crops (--object-crop)")
         self.refine, self.contour, self.joint, self.search = refine, contour, joint, search
         outputs = exported["outputs"] if exported else getattr(self.model, "split_names", ())
-        if refine_mask not in REFINE_MASKS:
-            raise PvbenchError(f"unknown refine_mask {refine_mask!r}; known: {', '.join(REFINE_MASKS)}")
-        if refine_mask == "amodal" and "amodal" not in outputs:
-            raise PvbenchError(f"{checkpoint}: refine_mask 'amodal' needs a network that predicts amodal masks "
+        if choice_mask not in CHOICE_MASKS:
+            raise PvbenchError(f"unknown choice_mask {choice_mask!r}; known: {', '.join(CHOICE_MASKS)}")
+        if choice_mask == "amodal" and "amodal" not in outputs:
+            raise PvbenchError(f"{checkpoint}: choice_mask 'amodal' needs a network that predicts amodal masks "
                                f"(pvbench train --amodal)")
-        #: the refinements fit and score the amodal mask (else the visible one)
-        self.refine_amodal = "amodal" in outputs and refine_mask != "visible"
+        #: the rotation search chooses by the amodal mask (else by the visible one)
+        self.choice_amodal = "amodal" in outputs and choice_mask != "visible"
         self._surfaces: dict[int, np.ndarray] = {}
         #: the whole-image pass's input (the model's own scale unless ``first_pass_scale`` is given)
         self.first_input = self.meta.input
@@ -326,8 +326,8 @@ class Predictor:
             label += f":first-{self.first_pass_mask}"
         if stage != "none":
             label += f":{stage}"
-            if self.meta.model_config.get("amodal") and not self.refine_amodal:
-                label += ":visible-mask"  # an amodal network's refinements on its visible mask
+            if stage == "search" and self.meta.model_config.get("amodal") and not self.choice_amodal:
+                label += ":visible-choice"  # an amodal network's search choosing by its visible mask
         if self.runtime == "onnx":
             label += ":onnx-int8" if self.model.metadata.get("int8") else ":onnx"
         elif self.precision == "bf16":
@@ -502,11 +502,8 @@ class Predictor:
             if self.refine != "none" and pose.R is not None and view.crop_to_image is not None:
                 ta = time.perf_counter()
                 mesh = self.models.mesh(ref.id)
-                if self.refine_amodal:
-                    logit = view.outputs["amodal"].detach().float().cpu()
-                else:
-                    seg = view.outputs["seg"].detach().float().cpu()
-                    logit = seg[1] - seg[0]
+                seg = view.outputs["seg"].detach().float().cpu()
+                logit = seg[1] - seg[0]
                 to_view = invert_affine(view.crop_to_image)
                 if self.refine in ("joint", "search"):
                     fit = fit_pose(pose.R, pose.t, camera.K, to_view, logit, mesh.vertices, mesh.faces,
@@ -516,12 +513,13 @@ class Predictor:
                         fit = search_pose(fit, 1000 * (time.perf_counter() - ta), camera.K, to_view, logit,
                                           mesh.vertices, mesh.faces, self.keypoints_3d[ref.id], kps, cov,
                                           self.contour, self.joint, self._surfaces[ref.id], self.pnp, self.search,
-                                          self.refine_amodal)
+                                          view.outputs["amodal"].detach().float().cpu() if self.choice_amodal else None)
                     R_fit = fit.R
                 else:
                     fit = fit_translation(pose.R, pose.t, camera.K, to_view, logit,
                                           mesh.vertices, mesh.faces, self.contour)
-                refinement = {"kind": self.refine, **({"mask": "amodal"} if self.refine_amodal else {}), **fit.as_dict()}
+                amodal = self.choice_amodal and self.refine == "search"
+                refinement = {"kind": self.refine, **({"choice_mask": "amodal"} if amodal else {}), **fit.as_dict()}
                 t_fit, t_refine = fit.t, 1000 * (time.perf_counter() - ta)
             out.append(Prediction(
                 ref.name, ref.id, bool(pose.ok), pose.reason if not pose.ok else "", R_fit, t_fit, kps, cov,
@@ -585,8 +583,8 @@ def _crop_placement(mask: np.ndarray, valid: np.ndarray, keypoints: np.ndarray, 
 PIPELINES = ("auto", "two-stage", "full")
 #: which object pixels of a two-stage model's whole-image pass place its crop
 FIRST_PASS_MASKS = ("all", "largest", "voted", "verified")
-#: the masks the refinements can fit (:class:`Predictor`'s ``refine_mask``)
-REFINE_MASKS = ("auto", "visible", "amodal")
+#: the masks the rotation search can choose by (:class:`Predictor`'s ``choice_mask``)
+CHOICE_MASKS = ("auto", "visible", "amodal")
 
 
 def mask_regions(mask: torch.Tensor, limit: int) -> list[torch.Tensor]:

@@ -32,12 +32,16 @@ The joint fit's pose stands whenever it scores best; :class:`SearchFit`
 says which pose was kept and carries the joint fit, which ``pvbench
 evaluate`` also scores (rows ``:joint``).
 
-**With an amodal mask** (``amodal=True``: ``logit`` is a network's
-prediction of the object's whole silhouette, its hidden parts included, from
-a model trained with ``--amodal``), silhouette outside the mask is no longer
-excused as occlusion: the screen and the choice weigh it by
-``amodal_screen_extra_weight`` and ``amodal_extra_weight``, and the fits follow
-that mask's outline, which an occluder does not cut.
+**With an amodal mask** (``amodal``: a network's prediction of the object's
+whole silhouette ``A``, its hidden parts included, from a model trained with
+``--amodal``), the choice scores against ``A`` instead of ``M``:
+``|A \ S| / |A| + amodal_extra_weight * |S \ A| / |S| + keypoint_weight * log(1 + e_kp)``,
+so silhouette outside the object's whole extent is no longer excused as
+occlusion. The screen and the fits keep the visible mask and its outline,
+whose edges are observed (the amodal mask's hidden part is the network's
+guess, too coarse for the outline term). Each candidate records both pairs
+of terms (``miss`` / ``extra`` against ``M``, ``amodal_miss`` /
+``amodal_extra`` against ``A``).
 """
 
 from __future__ import annotations
@@ -71,8 +75,7 @@ class SearchConfig:
         screen_extra_weight: weight of the silhouette outside the mask when screening.
         extra_weight: the same weight when choosing between the fitted poses.
         keypoint_weight: weight of ``log(1 + keypoint term)`` when choosing.
-        amodal_screen_extra_weight, amodal_extra_weight: the two weights of the silhouette outside the mask
-            when the mask is amodal.
+        amodal_extra_weight: the weight of the silhouette outside the amodal mask when choosing by it.
     """
 
     axes: int = 30
@@ -81,7 +84,6 @@ class SearchConfig:
     screen_extra_weight: float = 0.3
     extra_weight: float = 1.0
     keypoint_weight: float = 0.01
-    amodal_screen_extra_weight: float = 1.0
     amodal_extra_weight: float = 1.0
 
     def __post_init__(self):
@@ -91,7 +93,6 @@ class SearchConfig:
               "starts": isinstance(self.starts, int) and 1 <= self.starts <= 1 + self.axes * len(angles),
               "screen_extra_weight": self.screen_extra_weight >= 0, "extra_weight": self.extra_weight >= 0,
               "keypoint_weight": self.keypoint_weight >= 0,
-              "amodal_screen_extra_weight": self.amodal_screen_extra_weight >= 0,
               "amodal_extra_weight": self.amodal_extra_weight >= 0}
         bad = [n for n, good in ok.items() if not good]
         if bad:
@@ -190,10 +191,11 @@ def search_pose(joint: JointFit, joint_ms: float, K: np.ndarray, image_to_view: 
                 keypoints_3d: np.ndarray, keypoints_2d: np.ndarray, cov: np.ndarray,
                 contour: ContourConfig = ContourConfig(), joint_config: JointConfig = JointConfig(),
                 surface: np.ndarray | None = None, pnp: PnPConfig = PnPConfig(),
-                config: SearchConfig = SearchConfig(), amodal: bool = False) -> SearchFit:
+                config: SearchConfig = SearchConfig(), amodal: torch.Tensor | np.ndarray | None = None) -> SearchFit:
     """The joint fit's pose, or a pose from a wider rotation search that the predicted mask prefers (module
     docstring). Arguments as :func:`pvbench.pvnet.joint.fit_pose`'s, with ``joint`` its outcome; ``amodal``:
-    ``logit`` is an amodal mask's."""
+    the network's amodal-mask logit in the view's pixels (``logit``'s shape), which the choice then scores
+    against, or None."""
     R0, t0 = np.asarray(joint.R, np.float64), np.asarray(joint.t, np.float64)
 
     def stand(reason: str, score=float("nan"), candidates=()) -> SearchFit:
@@ -206,6 +208,12 @@ def search_pose(joint: JointFit, joint_ms: float, K: np.ndarray, image_to_view: 
         return stand("no mask outline or no pose to search from")
     M = edges.mask
     h, w = edges.view_hw
+    A = None
+    if amodal is not None:
+        a = amodal.numpy() if isinstance(amodal, torch.Tensor) else np.asarray(amodal)
+        if a.shape != M.shape:
+            raise PvbenchError(f"rotation search: amodal logit of shape {a.shape}, expected the mask's {M.shape}")
+        A = a > 0
     Kv = np.vstack([np.asarray(image_to_view, np.float64), [0.0, 0.0, 1.0]]) @ K
     voted = whitened_keypoints(keypoints_3d, keypoints_2d, cov, pnp)
     if voted is None:
@@ -217,9 +225,9 @@ def search_pose(joint: JointFit, joint_ms: float, K: np.ndarray, image_to_view: 
     n_mask = max(int(M.sum()), 1)
     points = surface if surface is not None else surface_points(vertices, faces, joint_config.samples)
 
-    def parts(R: np.ndarray, t: np.ndarray, screen: bool = False) -> tuple[float, float, float]:
+    def parts(R: np.ndarray, t: np.ndarray, screen: bool = False) -> tuple[float, ...]:
         """Mask outside the silhouette (share of the mask), silhouette outside the mask (share of the
-        silhouette), keypoint term."""
+        silhouette), keypoint term; with an amodal mask (not when screening) the first two against it."""
         if screen:
             S = splat_silhouette(Kv, R, t, points, w, h)
         else:
@@ -228,14 +236,16 @@ def search_pose(joint: JointFit, joint_ms: float, K: np.ndarray, image_to_view: 
             S = rasterize_silhouette(Kv, T, vertices, faces, w, h)
         p = (X @ R.T + t) @ K.T
         r = (W @ (p[:, :2] / p[:, 2:3] - mu)[:, :, None])[:, :, 0]
-        return (float((M & ~S).sum()) / n_mask, float((S & ~M).sum()) / max(int(S.sum()), 1),
-                float((r ** 2).sum(1).mean()))
+        out = (float((M & ~S).sum()) / n_mask, float((S & ~M).sum()) / max(int(S.sum()), 1),
+               float((r ** 2).sum(1).mean()))
+        if A is not None and not screen:
+            out += (float((A & ~S).sum()) / max(int(A.sum()), 1), float((S & ~A).sum()) / max(int(S.sum()), 1))
+        return out
 
-    extra_weight = config.amodal_extra_weight if amodal else config.extra_weight
-    screen_extra_weight = config.amodal_screen_extra_weight if amodal else config.screen_extra_weight
-
-    def choice(p: tuple[float, float, float]) -> float:
-        return p[0] + extra_weight * p[1] + config.keypoint_weight * np.log1p(p[2])
+    def choice(p: tuple[float, ...]) -> float:
+        if A is not None:
+            return p[3] + config.amodal_extra_weight * p[4] + config.keypoint_weight * np.log1p(p[2])
+        return p[0] + config.extra_weight * p[1] + config.keypoint_weight * np.log1p(p[2])
 
     offsets = rotation_offsets(config)
     screened = []
@@ -245,16 +255,17 @@ def search_pose(joint: JointFit, joint_ms: float, K: np.ndarray, image_to_view: 
         if not (np.all(np.isfinite(t)) and t[2] > 0.05 * t0[2]):
             continue
         miss, extra, _ = parts(R, t, screen=True)
-        screened.append((miss + screen_extra_weight * extra, i, R, t))
+        screened.append((miss + config.screen_extra_weight * extra, i, R, t))
     screened.sort(key=lambda s: s[0])
     wide = JointConfig(**{**asdict(joint_config), "max_rotation_deg": 180.0})
     candidates = []
 
     def compare(i: int, R: np.ndarray, t: np.ndarray) -> float:
-        miss, extra, kp = parts(R, t)
-        score = float(choice((miss, extra, kp)))
+        p = parts(R, t)
+        score = float(choice(p))
         candidates.append({"hypothesis": int(i), "R": [[float(v) for v in row] for row in R],
-                           "t": [float(v) for v in t], "miss": miss, "extra": extra, "keypoints": kp, "score": score})
+                           "t": [float(v) for v in t], "miss": p[0], "extra": p[1], "keypoints": p[2], "score": score}
+                          | ({"amodal_miss": p[3], "amodal_extra": p[4]} if A is not None else {}))
         return score
 
     best_score = joint_score = compare(-1, R0, t0)

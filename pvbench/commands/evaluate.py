@@ -66,10 +66,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default), the mask's largest region, its most consistently voting region, or the "
                              "crop that votes most consistently of its 4 largest regions' (rows labelled "
                              "':first-MODE')")
-    parser.add_argument("--refine-mask", default="auto", choices=("auto", "visible", "amodal"),
-                        help="the mask the refinements fit and score: auto (default: the network's amodal mask "
+    parser.add_argument("--choice-mask", default="auto", choices=("auto", "visible", "amodal"),
+                        help="the mask --refine search chooses its pose by: auto (default: the network's amodal mask "
                              "where it predicts one, pvbench train --amodal, else its visible mask), visible or "
-                             "amodal")
+                             "amodal; the fits follow the visible mask's outline")
     parser.add_argument("--refine", default="none", choices=("none", "contour", "joint", "search"),
                         help="contour: two-stage models' translations fitted to the outline of their predicted "
                              "mask after PnP; joint: rotation and translation fitted to the voted keypoints and "
@@ -100,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
         bop_reference=parse_reference(args.bop_reference), out=args.out, device=args.device,
         oracle=not args.no_oracle, overlays=args.overlays, workers=args.workers, backend=args.backend,
         rerender=args.rerender, pixel_filter=args.pixel_filter, pipeline=args.pipeline,
-        first_pass_mask=args.first_pass_mask, refine=args.refine, refine_mask=args.refine_mask,
+        first_pass_mask=args.first_pass_mask, refine=args.refine, choice_mask=args.choice_mask,
         also_filters=() if args.also_filters.strip().lower() == "none" else _names(args.also_filters) or (),
         executor=args.executor, ray_address=args.ray_address, resume=args.resume,
     )

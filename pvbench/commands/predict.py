@@ -35,10 +35,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--first-pass-mask", default="all", choices=("all", "largest", "voted", "verified"),
                         help="two-stage models: which object pixels of the whole-image pass place the crop "
                              "(pvbench evaluate --help)")
-    parser.add_argument("--refine-mask", default="auto", choices=("auto", "visible", "amodal"),
-                        help="the mask the refinements fit and score: auto (default: the network's amodal mask "
+    parser.add_argument("--choice-mask", default="auto", choices=("auto", "visible", "amodal"),
+                        help="the mask --refine search chooses its pose by: auto (default: the network's amodal mask "
                              "where it predicts one, pvbench train --amodal, else its visible mask), visible or "
-                             "amodal")
+                             "amodal; the fits follow the visible mask's outline")
     parser.add_argument("--refine", default="none", choices=("none", "contour", "joint", "search"),
                         help="contour: a two-stage model's translation fitted to the outline of its predicted mask "
                              "after PnP; joint: rotation and translation fitted to the voted keypoints and that "
@@ -80,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
 
     predictor = Predictor(args.checkpoint, device=args.device, method=args.pnp, seed=args.seed,
                           pixel_filter=args.pixel_filter, pipeline=args.pipeline, runtime=args.runtime,
-                          threads=args.threads, first_pass_mask=args.first_pass_mask, refine=args.refine, refine_mask=args.refine_mask)
+                          threads=args.threads, first_pass_mask=args.first_pass_mask, refine=args.refine,
+                          choice_mask=args.choice_mask)
     results = []
     for image in args.images:
         rgb = read_rgb(image)

@@ -1,8 +1,8 @@
-"""Probe: a network trained with ``--amodal``, its refinements fitted and scored on the amodal mask against
-the visible one (``Predictor(refine_mask=...)``), on the same network outputs and targets.
+"""Probe: a network trained with ``--amodal``, its rotation search choosing by the amodal mask against by the
+visible one (``Predictor(choice_mask=...)``), on the same network outputs and targets.
 
 For each protocol folder ``PROTOCOLS_DIR/PROTOCOL/OBJECT`` and each mask in MASKS (default
-``visible,amodal``), runs ``Predictor(refine="search", refine_mask=MASK)`` on the first COUNT targets and
+``visible,amodal``), runs ``Predictor(refine="search", choice_mask=MASK)`` on the first COUNT targets and
 prints 2D projection / ADD(-S) % of PnP's poses, the joint fit's and the search's, the median depth error of
 the search's poses (estimated over true depth - 1), the median IoU of the predicted amodal mask with the true
 one (from the visible mask's run: the same network outputs), and, for two masks, the paired count of targets
@@ -38,7 +38,7 @@ def keep_view(self, view, *args, **kwargs):  # the last pass's amodal logit, in 
 
 
 Predictor._vote_and_solve = keep_view
-predictors = {m: Predictor(model, device="cpu", refine="search", refine_mask=m) for m in masks}
+predictors = {m: Predictor(model, device="cpu", refine="search", choice_mask=m) for m in masks}
 obj_id = predictors[masks[0]].meta.objects[0].id
 rows = []
 for proto in protocols.split(","):
@@ -80,7 +80,7 @@ for proto in protocols.split(","):
             v = [r[f"{m}:{stage}"] for r in rs]
             cells.append(f"{stage} {100 * np.mean([x['proj'] for x in v]):5.1f} / {100 * np.mean([x['add'] for x in v]):5.1f}")
         depth = np.nanmedian([r[f"{m}:search"]["depth"] for r in rs])
-        print(f"  refine_mask {m:>8}: " + "   ".join(cells) + f"   search depth error {100 * depth:+.1f}%")
+        print(f"  choice_mask {m:>8}: " + "   ".join(cells) + f"   search depth error {100 * depth:+.1f}%")
     if len(masks) == 2:
         a, b = masks
         gained = sum(r[f"{b}:search"]["proj"] and not r[f"{a}:search"]["proj"] for r in rs)

@@ -8,7 +8,11 @@ hold it: BOP's ``mask``). Before building that, this probe scores each candidate
 "search")`` against the *true* masks of the image (the best such a head could do):
 
 * ``iou_full``: IoU of the candidate's silhouette with the true amodal mask;
-* ``iou_visib``: IoU with the true visible mask (for comparison: what a perfect visible mask gives).
+* ``iou_visib``: IoU with the true visible mask (for comparison: what a perfect visible mask gives);
+* for a network trained with ``--amodal`` (its search run on the visible mask, ``choice_mask="visible"``):
+  ``iou_pred``, the IoU with the network's own amodal mask, and ``pred_miss`` / ``pred_extra``, the search's
+  two mask terms against it (the choice ``pred_miss + pred_extra + 0.01 log(1 + keypoints)``: the amodal
+  mask in the choice only, the fits on the visible outline).
 
 It prints, per protocol, the 2D-projection / ADD(-S) rates of the poses chosen by the search's own score, by
 ``iou_full`` and by ``iou_visib``, and, of the targets with both a passing and a failing candidate, how many
@@ -24,6 +28,7 @@ import torch
 
 from pvbench.geometry.raster import rasterize_silhouette
 from pvbench.geometry.transforms import make_transform
+from pvbench.pvnet.crops import warp_labels
 from pvbench.pvnet.predict import Predictor
 from pvbench.pvnet.search import SearchConfig
 from search_probe import search_targets
@@ -36,13 +41,32 @@ def iou(a, b):
     return float((a & b).sum()) / max(int((a | b).sum()), 1)
 
 
+seen = {}
+_vote_and_solve = Predictor._vote_and_solve
+
+
+def keep_amodal(self, view, *args, **kwargs):  # the last crop's amodal mask, in the image
+    a = view.outputs.get("amodal")
+    if a is not None and view.crop_to_image is not None:
+        h, w = view.image_hw
+        seen["amodal"] = warp_labels((a.detach().float().cpu().numpy() > 0).astype(np.uint8), view.crop_to_image, 0,
+                                     size_wh=(w, h)) > 0
+    return _vote_and_solve(self, view, *args, **kwargs)
+
+
 def true_masks(c, R, t, sample, lab, ti, pred, mesh):
     cam = lab.camera
     S = rasterize_silhouette(cam.K, make_transform(R, t), mesh.vertices, mesh.faces, cam.width, cam.height)
-    return {"iou_full": iou(S, sample.masks[ti]), "iou_visib": iou(S, sample.masks_visib[ti])}
+    out = {"iou_full": iou(S, sample.masks[ti]), "iou_visib": iou(S, sample.masks_visib[ti])}
+    A = seen.get("amodal")
+    if A is not None:
+        out |= {"iou_pred": iou(S, A), "pred_miss": float((A & ~S).sum()) / max(int(A.sum()), 1),
+                "pred_extra": float((S & ~A).sum()) / max(int(S.sum()), 1)}
+    return out
 
 
-predictor = Predictor(model, device="cpu", refine="search")
+Predictor._vote_and_solve = keep_amodal
+predictor = Predictor(model, device="cpu", refine="search", choice_mask="visible")
 targets = search_targets(predictor, root, obj, protocols, count, extra=true_masks, setup=lambda ds, mesh: mesh)
 json.dump(targets, open(out, "w"))
 
@@ -52,6 +76,9 @@ rules = {
     "true amodal mask IoU": lambda c: -c["iou_full"],
     "true visible mask IoU": lambda c: -c["iou_visib"],
 }
+if targets and targets[0]["candidates"] and "iou_pred" in targets[0]["candidates"][0]:
+    rules |= {"predicted amodal IoU": lambda c: -c["iou_pred"],
+              "search's score, amodal": lambda c: c["pred_miss"] + c["pred_extra"] + d.keypoint_weight * np.log1p(c["keypoints"])}
 for proto in protocols.split(","):
     ts = [t for t in targets if t["protocol"] == proto]
     mixed = [t for t in ts if any(c["proj_pass"] for c in t["candidates"])

@@ -135,23 +135,24 @@ def test_training_with_amodal_records_it_and_the_last_layer_carries_it_over(data
     lab = ds.labels[0]
     rgb = ds.load(lab, depth=False).rgb
     for mask, key in (("auto", "amodal"), ("amodal", "amodal"), ("visible", None)):
-        predictor = Predictor(crops, device="cpu", refine="search", refine_mask=mask)
-        assert predictor.refine_amodal == (key is not None)
+        predictor = Predictor(crops, device="cpu", refine="search", choice_mask=mask)
+        assert predictor.choice_amodal == (key is not None)
         pred = predictor.predict(rgb, lab.camera)[0]
         if pred.refinement is not None:
-            assert pred.refinement.get("mask") == key
-        # the rows say which network and which mask: the amodal network's, refined on its visible mask apart
+            assert pred.refinement.get("choice_mask") == key
+        # the rows say which network and which mask: the amodal network's search choosing by its visible mask apart
         assert predictor.label_for("plain", "none") == "pvnet+amodal"
-        assert predictor.label == ("pvnet+amodal:search" if key else "pvnet+amodal:search:visible-mask")
-    with pytest.raises(PvbenchError, match="unknown refine_mask 'outline'"):
-        Predictor(crops, device="cpu", refine_mask="outline")
+        assert predictor.label_for("plain", "joint") == "pvnet+amodal:joint"
+        assert predictor.label == ("pvnet+amodal:search" if key else "pvnet+amodal:search:visible-choice")
+    with pytest.raises(PvbenchError, match="unknown choice_mask 'outline'"):
+        Predictor(crops, device="cpu", choice_mask="outline")
     # a run without it is the run it always was: no amodal term, no model-config key
     plain = tmp_path / "plain"
     train(_opts(data, plain))
     assert "amodal" not in json.loads((plain / LOG_FILE).read_text().splitlines()[0])
     assert "amodal" not in json.loads((plain / MODEL_JSON).read_text())["model_config"]
-    with pytest.raises(PvbenchError, match="refine_mask 'amodal' needs a network that predicts amodal masks"):
-        Predictor(plain, device="cpu", refine_mask="amodal")
+    with pytest.raises(PvbenchError, match="choice_mask 'amodal' needs a network that predicts amodal masks"):
+        Predictor(plain, device="cpu", choice_mask="amodal")
 
 
 def _occluded(duck, t_true):
@@ -163,42 +164,51 @@ def _occluded(duck, t_true):
     return R, m, visible, logit
 
 
-@pytest.mark.parametrize("axis,deg", [((1.0, 0.3, 0.0), 60.0), ((0.0, 1.0, 0.2), 90.0)])
-def test_the_search_on_the_amodal_mask_is_not_misled_by_the_occluder_s_edge(duck, duck_keypoints, axis, deg) -> None:
-    """Half the duck hidden, its keypoints exact, the joint fit held far off: fitted and scored on the amodal
-    mask, the search lands on the truth; on the visible half (whose cut edge the outline term follows) it does
-    not get as close."""
+def test_the_search_chooses_by_the_amodal_mask_and_fits_the_visible_outline(duck, duck_keypoints) -> None:
+    """Half the duck hidden, the joint fit held 60 degrees off: with the amodal mask the same hypotheses are
+    screened and fitted (on the visible mask and its outline, as without it), and only the choice scores
+    against the amodal mask."""
     t_true = np.array([0.01, 0.0, 0.8])
     R, m, visible, amodal = _occluded(duck, t_true)
     V, F, _ = duck
     surface = surface_points(V, F, 8000)
     uv = _project(R, t_true, duck_keypoints)
     cov = np.tile(np.eye(2) * 4.0, (len(duck_keypoints), 1, 1))
-    R_off = axis_angle_to_matrix(np.array(axis), np.radians(deg)) @ R
-    held = JointConfig(max_rotation_deg=1.0)
-    fits = {}
-    for name, logit in (("amodal", amodal), ("visible", visible)):
-        stuck = fit_pose(R_off, t_true, K, m, logit, V, F, duck_keypoints, uv, cov, config=held, surface=surface)
-        fits[name] = search_pose(stuck, 1.0, K, m, logit, V, F, duck_keypoints, uv, cov, surface=surface,
-                                 amodal=name == "amodal")
-    a, v = fits["amodal"], fits["visible"]
-    assert a.accepted and _angle(a.R, R) < 2.5 and np.linalg.norm(a.t - t_true) < 0.003
-    assert _angle(v.R, R) > _angle(a.R, R) + 2 and np.linalg.norm(v.t - t_true) > np.linalg.norm(a.t - t_true)
+    R_off = axis_angle_to_matrix(np.array([1.0, 0.3, 0.0]), np.radians(60.0)) @ R
+    stuck = fit_pose(R_off, t_true, K, m, visible, V, F, duck_keypoints, uv, cov,
+                     config=JointConfig(max_rotation_deg=1.0), surface=surface)
+    plain = search_pose(stuck, 1.0, K, m, visible, V, F, duck_keypoints, uv, cov, surface=surface)
+    chose = search_pose(stuck, 1.0, K, m, visible, V, F, duck_keypoints, uv, cov, surface=surface,
+                        amodal=torch.from_numpy(amodal))
+    assert chose.accepted and _angle(chose.R, R) < 8 and np.linalg.norm(chose.t - t_true) < 0.02
+    assert [c["hypothesis"] for c in chose.candidates] == [c["hypothesis"] for c in plain.candidates]
+    for a, b in zip(chose.candidates, plain.candidates):  # the same fitted poses and visible-mask terms
+        assert a["R"] == b["R"] and a["t"] == b["t"] and (a["miss"], a["extra"]) == (b["miss"], b["extra"])
+        assert 0 <= a["amodal_miss"] <= 1 and 0 <= a["amodal_extra"] <= 1 and "amodal_miss" not in b
+        assert abs(a["score"] - (a["amodal_miss"] + a["amodal_extra"] + 0.01 * np.log1p(a["keypoints"]))) < 1e-12
+    assert chose.score == min(c["score"] for c in chose.candidates)
+    # the silhouette beyond the visible half: excused against the visible mask, not against the amodal one
+    assert all(c["amodal_extra"] < c["extra"] for c in chose.candidates)
+    # the visible mask given as the amodal one: the same terms, the same choice
+    same = search_pose(stuck, 1.0, K, m, visible, V, F, duck_keypoints, uv, cov, surface=surface, amodal=visible)
+    assert all(c["amodal_miss"] == c["miss"] and c["amodal_extra"] == c["extra"] for c in same.candidates)
+    assert np.array_equal(same.R, plain.R) and np.array_equal(same.t, plain.t)
+    with pytest.raises(PvbenchError, match=r"amodal logit of shape \(4, 4\)"):
+        search_pose(stuck, 1.0, K, m, visible, V, F, duck_keypoints, uv, cov, amodal=np.zeros((4, 4)))
 
 
-def test_the_amodal_weights_are_the_search_s_own(duck, duck_keypoints) -> None:
+def test_the_amodal_weight_is_the_search_s_own(duck, duck_keypoints) -> None:
     t_true = np.array([0.0, 0.0, 0.8])
-    R, m, _, amodal = _occluded(duck, t_true)
+    R, m, visible, amodal = _occluded(duck, t_true)
     V, F, _ = duck
     uv = _project(R, t_true, duck_keypoints)
     cov = np.tile(np.eye(2), (len(duck_keypoints), 1, 1))
-    joint = fit_pose(R, t_true, K, m, amodal, V, F, duck_keypoints, uv, cov)
-    base = search_pose(joint, 1.0, K, m, amodal, V, F, duck_keypoints, uv, cov, amodal=True)
-    for c in base.candidates:
-        assert abs(c["score"] - (c["miss"] + 1.0 * c["extra"] + 0.01 * np.log1p(c["keypoints"]))) < 1e-12
-    heavy = search_pose(joint, 1.0, K, m, amodal, V, F, duck_keypoints, uv, cov, amodal=True,
+    joint = fit_pose(R, t_true, K, m, visible, V, F, duck_keypoints, uv, cov)
+    base = search_pose(joint, 1.0, K, m, visible, V, F, duck_keypoints, uv, cov, amodal=amodal)
+    heavy = search_pose(joint, 1.0, K, m, visible, V, F, duck_keypoints, uv, cov, amodal=amodal,
                         config=SearchConfig(amodal_extra_weight=3.0, extra_weight=0.0))
     first, again = base.candidates[0], heavy.candidates[0]  # the joint fit's pose: the same parts, scored otherwise
-    assert again["miss"] == first["miss"] and abs(again["score"] - (first["score"] + 2.0 * first["extra"])) < 1e-12
+    assert again["amodal_miss"] == first["amodal_miss"]
+    assert abs(again["score"] - (first["score"] + 2.0 * first["amodal_extra"])) < 1e-12
     with pytest.raises(PvbenchError, match="amodal_extra_weight=-1"):
         SearchConfig(amodal_extra_weight=-1.0)
