@@ -16,58 +16,35 @@ import sys
 import numpy as np
 import torch
 
-from pvbench.benchmark.evaluate import model_points, score
-from pvbench.dataset.reader import BopDataset
-from pvbench.pvnet.crops import warp_labels
+from pvbench.benchmark.evaluate import score
 from pvbench.pvnet.predict import Predictor
+from search_probe import capture_amodal, each_target
 
 torch.set_num_threads(2)
 model, root, obj, protocols, count, out = sys.argv[1:7]
 masks = sys.argv[7].split(",") if len(sys.argv) > 7 else ["visible", "amodal"]
 seen = {}
-_vote_and_solve = Predictor._vote_and_solve
-
-
-def keep_view(self, view, *args, **kwargs):  # the last pass's amodal logit, in the image
-    a = view.outputs.get("amodal")
-    if a is not None and view.crop_to_image is not None:
-        h, w = view.image_hw
-        seen["amodal"] = warp_labels((a.detach().float().cpu().numpy() > 0).astype(np.uint8), view.crop_to_image, 0,
-                                     size_wh=(w, h)) > 0
-    return _vote_and_solve(self, view, *args, **kwargs)
-
-
-Predictor._vote_and_solve = keep_view
+capture_amodal(seen)
 predictors = {m: Predictor(model, device="cpu", refine="search", choice_mask=m) for m in masks}
 obj_id = predictors[masks[0]].meta.objects[0].id
 rows = []
-for proto in protocols.split(","):
-    ds = BopDataset(f"{root}/{proto}/{obj}", "test")
-    info, mesh = ds.models.info(obj_id), ds.models.mesh(obj_id)
-    pts = model_points(np.asarray(mesh.vertices))
-    n = 0
-    for lab in ds.labels:
-        for ti, t in enumerate(lab.targets):
-            if n >= int(count) or t.obj_id != obj_id:
-                continue
-            n += 1
-            sample = ds.load(lab, depth=False)
-            row = {"protocol": proto, "im_id": int(lab.im_id), "occlusion": 1.0 - float(t.visib_fract)}
-            for m, predictor in predictors.items():
-                seen.clear()
-                pred = {q.obj_id: q for q in predictor.predict(sample.rgb, lab.camera)}[obj_id]
-                ref = pred.refinement or {}
-                joint = ref.get("joint") or {}
-                poses = {"pnp": (pred.R_pnp, pred.t_pnp), "search": (pred.R, pred.t),
-                         "joint": (np.array(joint["R"]), np.array(joint["t"])) if joint.get("R") else (None, None)}
-                for stage, (R, tt) in poses.items():
-                    s = score(R, tt, t.T_m2c, lab.camera.K, pts, info.diameter, info.symmetric)
-                    row[f"{m}:{stage}"] = {"proj": bool(s["proj_pass"]), "add": bool(s["add_pass"]),
-                                           "depth": float(s["depth_err_rel"])}
-                if "amodal" in seen:
-                    full = sample.masks[ti]
-                    row["amodal_iou"] = float((seen["amodal"] & full).sum() / max((seen["amodal"] | full).sum(), 1))
-            rows.append(row)
+for proto, ds, info, pts, lab, ti, t, sample in each_target(root, obj, obj_id, protocols, count):
+    row = {"protocol": proto, "im_id": int(lab.im_id), "occlusion": 1.0 - float(t.visib_fract)}
+    for m, predictor in predictors.items():
+        seen.clear()
+        pred = {q.obj_id: q for q in predictor.predict(sample.rgb, lab.camera)}[obj_id]
+        ref = pred.refinement or {}
+        joint = ref.get("joint") or {}
+        poses = {"pnp": (pred.R_pnp, pred.t_pnp), "search": (pred.R, pred.t),
+                 "joint": (np.array(joint["R"]), np.array(joint["t"])) if joint.get("R") else (None, None)}
+        for stage, (R, tt) in poses.items():
+            s = score(R, tt, t.T_m2c, lab.camera.K, pts, info.diameter, info.symmetric)
+            row[f"{m}:{stage}"] = {"proj": bool(s["proj_pass"]), "add": bool(s["add_pass"]),
+                                   "depth": float(s["depth_err_rel"])}
+        if "amodal" in seen:
+            full = sample.masks[ti]
+            row["amodal_iou"] = float((seen["amodal"] & full).sum() / max((seen["amodal"] | full).sum(), 1))
+    rows.append(row)
 json.dump(rows, open(out, "w"))
 
 for proto in protocols.split(","):

@@ -28,10 +28,9 @@ import torch
 
 from pvbench.geometry.raster import rasterize_silhouette
 from pvbench.geometry.transforms import make_transform
-from pvbench.pvnet.crops import warp_labels
 from pvbench.pvnet.predict import Predictor
 from pvbench.pvnet.search import SearchConfig
-from search_probe import search_targets
+from search_probe import capture_amodal, search_targets
 
 torch.set_num_threads(2)
 model, root, obj, protocols, count, out = sys.argv[1:7]
@@ -42,16 +41,7 @@ def iou(a, b):
 
 
 seen = {}
-_vote_and_solve = Predictor._vote_and_solve
-
-
-def keep_amodal(self, view, *args, **kwargs):  # the last crop's amodal mask, in the image
-    a = view.outputs.get("amodal")
-    if a is not None and view.crop_to_image is not None:
-        h, w = view.image_hw
-        seen["amodal"] = warp_labels((a.detach().float().cpu().numpy() > 0).astype(np.uint8), view.crop_to_image, 0,
-                                     size_wh=(w, h)) > 0
-    return _vote_and_solve(self, view, *args, **kwargs)
+capture_amodal(seen)
 
 
 def true_masks(c, R, t, sample, lab, ti, pred, mesh):
@@ -65,7 +55,6 @@ def true_masks(c, R, t, sample, lab, ti, pred, mesh):
     return out
 
 
-Predictor._vote_and_solve = keep_amodal
 predictor = Predictor(model, device="cpu", refine="search", choice_mask="visible")
 targets = search_targets(predictor, root, obj, protocols, count, extra=true_masks, setup=lambda ds, mesh: mesh)
 json.dump(targets, open(out, "w"))
