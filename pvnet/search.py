@@ -41,7 +41,8 @@ occlusion. The screen and the fits keep the visible mask and its outline,
 whose edges are observed (the amodal mask's hidden part is the network's
 guess, too coarse for the outline term). Each candidate records both pairs
 of terms (``miss`` / ``extra`` against ``M``, ``amodal_miss`` /
-``amodal_extra`` against ``A``).
+``amodal_extra`` against ``A``). An empty amodal mask leaves the choice to
+``M``.
 """
 
 from __future__ import annotations
@@ -214,6 +215,8 @@ def search_pose(joint: JointFit, joint_ms: float, K: np.ndarray, image_to_view: 
         if a.shape != M.shape:
             raise PvbenchError(f"rotation search: amodal logit of shape {a.shape}, expected the mask's {M.shape}")
         A = a > 0
+        if not A.any():  # the network sees no object there: nothing to choose by, so the visible mask decides
+            A = None
     Kv = np.vstack([np.asarray(image_to_view, np.float64), [0.0, 0.0, 1.0]]) @ K
     voted = whitened_keypoints(keypoints_3d, keypoints_2d, cov, pnp)
     if voted is None:

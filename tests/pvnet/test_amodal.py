@@ -3,6 +3,7 @@ search scoring against it."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from pvbench.pvnet.crops import CropSpec
 from pvbench.pvnet.data import InputSpec, PoseDataset, resize_bit_masks
 from pvbench.pvnet.joint import JointConfig, fit_pose, surface_points
 from pvbench.pvnet.losses import LossWeights, total_loss
+import pvbench.pvnet.predict as predict_module
 from pvbench.pvnet.predict import Predictor
 from pvbench.pvnet.registry import create_model
 from pvbench.pvnet.search import SearchConfig, search_pose
@@ -110,7 +112,8 @@ def _opts(data: Path, out: Path, variant: str = "pvnet", **kw) -> TrainOptions:
                         overrides=overrides, progress=False, **kw)
 
 
-def test_training_with_amodal_records_it_and_the_last_layer_carries_it_over(data: Path, tmp_path: Path) -> None:
+def test_training_with_amodal_records_it_and_the_last_layer_carries_it_over(data: Path, tmp_path: Path,
+                                                                            monkeypatch) -> None:
     out = tmp_path / "pvnet"
     train(_opts(data, out, overrides={"amodal": True}))
     log = [json.loads(line) for line in (out / LOG_FILE).read_text().splitlines()]
@@ -134,12 +137,29 @@ def test_training_with_amodal_records_it_and_the_last_layer_carries_it_over(data
     ds = BopDataset(data, "train")
     lab = ds.labels[0]
     rgb = ds.load(lab, depth=False).rgb
+    # a 3-step network finds no pose: give PnP's the true one, so the refinement runs, and record what the
+    # search is handed as the amodal mask
+    vote_and_solve, handed = predict_module.Predictor._vote_and_solve, []
+
+    def with_a_pose(self, *args, **kwargs):
+        mask, votes, kps, cov, pose, times = vote_and_solve(self, *args, **kwargs)
+        T = lab.targets[0].T_m2c
+        return mask, votes, kps, cov, dataclasses.replace(pose, R=T[:3, :3], t=T[:3, 3]), times
+
+    def search(*args, **kwargs):
+        handed.append(args[15])
+        return search_pose(*args, **kwargs)
+
+    monkeypatch.setattr(predict_module.Predictor, "_vote_and_solve", with_a_pose)
+    monkeypatch.setattr(predict_module, "search_pose", search)
     for mask, key in (("auto", "amodal"), ("amodal", "amodal"), ("visible", None)):
         predictor = Predictor(crops, device="cpu", refine="search", choice_mask=mask)
         assert predictor.choice_amodal == (key is not None)
         pred = predictor.predict(rgb, lab.camera)[0]
-        if pred.refinement is not None:
-            assert pred.refinement.get("choice_mask") == key
+        assert pred.refinement["kind"] == "search" and pred.refinement.get("choice_mask") == key
+        assert (handed[-1] is not None) == (key is not None)  # the network's amodal logit, or none
+        if key:
+            assert tuple(handed[-1].shape) == (32, 32) and handed[-1].dtype == torch.float32
         # the rows say which network and which mask: the amodal network's search choosing by its visible mask apart
         assert predictor.label_for("plain", "none") == "pvnet+amodal"
         assert predictor.label_for("plain", "joint") == "pvnet+amodal:joint"
@@ -193,6 +213,11 @@ def test_the_search_chooses_by_the_amodal_mask_and_fits_the_visible_outline(duck
     same = search_pose(stuck, 1.0, K, m, visible, V, F, duck_keypoints, uv, cov, surface=surface, amodal=visible)
     assert all(c["amodal_miss"] == c["miss"] and c["amodal_extra"] == c["extra"] for c in same.candidates)
     assert np.array_equal(same.R, plain.R) and np.array_equal(same.t, plain.t)
+    # an empty amodal mask (the network sees no object) leaves the choice to the visible mask
+    empty = search_pose(stuck, 1.0, K, m, visible, V, F, duck_keypoints, uv, cov, surface=surface,
+                        amodal=np.full_like(amodal, -1.0))
+    assert np.array_equal(empty.R, plain.R) and [c["score"] for c in empty.candidates] == [c["score"] for c in plain.candidates]
+    assert not any("amodal_miss" in c for c in empty.candidates)
     with pytest.raises(PvbenchError, match=r"amodal logit of shape \(4, 4\)"):
         search_pose(stuck, 1.0, K, m, visible, V, F, duck_keypoints, uv, cov, amodal=np.zeros((4, 4)))
 
