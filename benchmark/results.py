@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pvbench.dataset.atomic import atomic_write_text
+from pvbench.dataset.atomic import atomic_write_bytes, atomic_write_text
 from pvbench.errors import PvbenchError
 
 RESULTS_FORMAT = 5
@@ -137,13 +137,76 @@ def parse_vector(text: str, size: int, where: str) -> np.ndarray:
     return values
 
 
-def write_results(path: str | Path, df: pd.DataFrame) -> None:
-    """Write ``df`` (columns :data:`COLUMNS`) as CSV, atomically, sorted for stable output."""
+def write_results(path: str | Path, df: pd.DataFrame, compact: bool = False) -> None:
+    """Write ``df`` (columns :data:`COLUMNS`) as CSV, atomically, sorted for stable output; gzip-compressed
+    where ``path`` ends in ``.gz`` (the same bytes for the same rows: no time stamp in the header).
+
+    ``compact``: a file small enough to keep in a repository (a benchmark part's rows, about a
+    quarter of the size): numbers to 4 significant digits and the estimated poses left out (``R_est``,
+    ``t_est_m`` empty); the pass verdicts are kept as they were decided, so every table's rates are
+    the same as from the full file, and the error medians and curves the same to about 0.05%.
+    """
     missing = [c for c in COLUMNS if c not in df.columns]
     if missing:
         raise PvbenchError(f"{path}: cannot write results without the columns {', '.join(missing)}")
     df = df[list(COLUMNS)].sort_values(["protocol", "variant", "model", "object", "scene_id", "im_id", "gt_id"], kind="stable")
-    atomic_write_text(path, df.to_csv(index=False, float_format="%.9g"))
+    if compact:
+        df = df.assign(R_est="", t_est_m="")
+    text = df.to_csv(index=False, float_format="%.4g" if compact else "%.9g")
+    if str(path).endswith(".gz"):
+        import gzip
+
+        atomic_write_bytes(path, gzip.compress(text.encode(), compresslevel=9, mtime=0))
+    else:
+        atomic_write_text(path, text)
+
+
+#: What names one row: a method's result on one target.
+ROW_KEY = ("protocol", "variant", "method", "model", "object", "scene_id", "im_id", "gt_id")
+#: What a row measured: two files may both hold a row only where these agree (the oracle, scored in
+#: every part of a benchmark run, for example); times and versions may differ.
+_MEASURED = ("pose_found", "add_pass", "proj_pass", "cm5deg_pass", "addss_m", "proj_px", "re_deg", "te_m",
+             "R_est", "t_est_m")
+
+
+def read_many(paths: Sequence[str | Path]) -> pd.DataFrame:
+    """The rows of several results files as one table, for example the parts of a benchmark that ran on
+    other days or machines (each file read by :func:`read_results`).
+
+    A row (:data:`ROW_KEY`) in several files is kept once, from the first, where they agree on what it
+    measured (numbers to 0.1%, as a compact file keeps them; a pose left out of a compact file agrees
+    with any).
+
+    Raises:
+        PvbenchError: no file, or a row two files hold with different results (naming both files, the row
+            and the first column that differs).
+    """
+    paths = [Path(p) for p in paths]
+    if not paths:
+        raise PvbenchError("no results file given")
+    frames = [read_results(p).assign(_file=i) for i, p in enumerate(paths)]
+    if len(frames) == 1:
+        return frames[0].drop(columns="_file")
+    df = pd.concat(frames, ignore_index=True)
+    key = list(ROW_KEY)
+    dup = df.duplicated(key, keep=False)
+    if dup.any():
+        first = df[dup].groupby(key, sort=False, dropna=False).head(1).set_index(key)
+        for _, row in df[dup & df.duplicated(key, keep="first")].iterrows():
+            ref = first.loc[tuple(row[c] for c in key)]
+            for c in _MEASURED:
+                a, b = ref[c], row[c]
+                if c in ("R_est", "t_est_m") and "" in (a, b):  # a compact file keeps no pose
+                    continue
+                if not (a == b or (pd.isna(a) and pd.isna(b)) or (isinstance(a, float) and np.isclose(a, b, rtol=1e-3))):
+                    name = ", ".join(f"{k}={row[k]}" for k in ("protocol", "method", "model", "object", "im_id", "gt_id"))
+                    raise PvbenchError(
+                        f"{paths[int(ref['_file'])]} and {paths[int(row['_file'])]} both hold the row {name}, with "
+                        f"different results ({c}: {a} against {b}); drop one of the files or re-run its evaluation")
+        df = df[~df.duplicated(key, keep="first")]
+    # the order of one file that holds them all (write_results'), so that the tables are the same
+    df = df.sort_values(["protocol", "variant", "model", "object", "scene_id", "im_id", "gt_id"], kind="stable")
+    return df.drop(columns="_file").reset_index(drop=True)
 
 
 def read_results(path: str | Path) -> pd.DataFrame:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,6 +33,7 @@ import pandas as pd
 from pvbench.benchmark.metrics import accuracy_curve
 from pvbench.benchmark.seeds import PairedDifference, outcome_matrix, paired_difference, seed_bootstrap
 from pvbench.dataset.atomic import atomic_write_text
+from pvbench.errors import PvbenchError
 from pvbench.objects import LINEMOD_IDS
 from pvbench.benchmark.figures import methods_in_order, overlay_folders, overlay_grid, plot_curves, plot_occlusion
 
@@ -689,23 +691,32 @@ class TablesSummary:
         return f"{len(self.files)} files ({figures} figures) in {self.out}; start at {self.out / 'index.md'}"
 
 
-def write_tables(results: Path | None = None, out: Path | None = None) -> TablesSummary:
+def write_tables(results: Path | Sequence[Path] | None = None, out: Path | None = None) -> TablesSummary:
     """Every table and figure of a results file, into ``out`` (default: the results file's folder).
 
+    Several files (the parts of a benchmark run apart, for example) are tabled as one
+    (:func:`pvbench.benchmark.results.read_many`); ``out`` is then required.
     Each protocol's reference dataset comes from its rows
     (:func:`pvbench.benchmark.results.protocol_references`); overlays from
-    ``overlays/`` next to the results file, when there.
+    ``overlays/`` next to the results file, when there (one file only).
 
     Args:
-        results: the results CSV (None: :func:`pvbench.workspace.results_file`).
+        results: the results CSV, or several (None: :func:`pvbench.workspace.results_file`).
+
+    Raises:
+        PvbenchError: several files and no ``out``, or what :func:`~pvbench.benchmark.results.read_many` raises.
     """
-    from pvbench.benchmark.results import protocol_references, read_results
+    from pvbench.benchmark.results import protocol_references, read_many
     from pvbench.workspace import results_file
 
-    results = results_file() if results is None else Path(results)
-    df = read_results(results)
-    out = results.parent if out is None else Path(out)
-    refs = protocol_references(df, results)
-    has_overlays = (results.parent / "overlays").is_dir()
-    files = build(df, out, refs, results.parent if has_overlays else None)
+    paths = [results_file()] if results is None else [Path(results)] if isinstance(results, (str, Path)) else [
+        Path(p) for p in results]
+    if len(paths) > 1 and out is None:
+        raise PvbenchError(f"{len(paths)} results files: name the folder for their tables (--out)")
+    df = read_many(paths)
+    out = paths[0].parent if out is None else Path(out)
+    where = paths[0] if len(paths) == 1 else ", ".join(map(str, paths))
+    refs = protocol_references(df, where)
+    has_overlays = len(paths) == 1 and (paths[0].parent / "overlays").is_dir()
+    files = build(df, out, refs, paths[0].parent if has_overlays else None)
     return TablesSummary(out, files, list(refs))

@@ -24,7 +24,11 @@
 # EVAL_WORKERS CPUs when Ray is installed (pip install 'pvbench[ray]'; the same poses as one process, two
 # pairs at once, as the pose refinement is single-threaded), else in this process (EVAL_EXECUTOR=local).
 #
-# Parts are object:seed; the default is the seeds 0, 1, 2 of duck and seed 0 of cat.
+# Parts are object:seed; the default is the seeds 0, 1, 2 of duck and seed 0 of cat. Each part's rows
+# (per target, compact: numbers to 4 digits, no poses; under 1 MB) are kept in PARTS_DIR/OBJECT-seedSEED.csv.gz
+# (docs/runs/cpu for the real run, committed),
+# and the headline figures are tabled from every part file there, so parts that ran in other workspaces,
+# on other days or machines, count together (a part re-run replaces its file; delete a stale one).
 # A finished model is skipped and an interrupted one resumed (--resume), and an
 # interrupted evaluation keeps the units it finished (evaluate --resume), so
 # re-running a command continues it; a model folder trained with other
@@ -53,6 +57,8 @@ done
 wanted() { case ",$VARIANTS," in *",$1,"*) return 0;; *) return 1;; esac; }
 # the headline figures (pvbench tables --headline): docs/results.csv for the real run
 if [ "$PROFILE" = cpu ]; then HEADLINE=${HEADLINE:-docs/results.csv}; else HEADLINE=${HEADLINE:-$PVBENCH_WORKSPACE/results/headline-copy.csv}; fi
+# each part's rows, one file per part: the headline figures are tabled from every part found there
+if [ "$PROFILE" = cpu ]; then PARTS_DIR=${PARTS_DIR:-docs/runs/cpu}; else PARTS_DIR=${PARTS_DIR:-$PVBENCH_WORKSPACE/results/parts}; fi
 MODELS="$PVBENCH_WORKSPACE/models"
 start=$(date +%s)
 log() { echo "== $(date -u +%T) ($(( ($(date +%s) - start) / 60 )) min) $*"; }
@@ -98,7 +104,22 @@ for part in ${PARTS//,/ }; do
   [ "$VARIANTS" != "$ALL_VARIANTS" ] && oracle=(--no-oracle)  # a partial re-score keeps the oracle's rows
   "$PV" evaluate --objects "$obj" --models "$names" --count "$TEST_COUNT" --rerender --refine "$REFINE" "${oracle[@]}" --resume \
     --executor "$EVAL_EXECUTOR" --workers "$EVAL_WORKERS"
-  "$PV" tables --quiet --headline "$HEADLINE"
+  "$PV" tables --quiet
+  # the part's rows (its models' and the oracle's on its object), kept apart so that parts run on other days
+  # or machines make the headline figures together
+  # (every variant's: a partial re-score keeps the others' rows)
+  mkdir -p "$PARTS_DIR"
+  part_models=""
+  for v in ${ALL_VARIANTS//,/ }; do part_models="$part_models${part_models:+,}$v-$obj-$PROFILE$sfx"; done
+  "$VENV/bin/python" - "$PVBENCH_WORKSPACE/results/results.csv" "$PARTS_DIR/$obj-seed$seed.csv.gz" "$obj" "$part_models" <<'EOF'
+import sys
+from pvbench.benchmark.results import read_results, write_results
+src, dst, obj, names = sys.argv[1:]
+df = read_results(src)
+write_results(dst, df[(df["object"] == obj) & df["model"].isin(names.split(",") + ["oracle"])], compact=True)
+EOF
+  log "$part: its rows -> $PARTS_DIR/$obj-seed$seed.csv.gz"
+  "$PV" tables --quiet --results "$PARTS_DIR"/*.csv.gz --out "$PVBENCH_WORKSPACE/results/all-parts" --headline "$HEADLINE"
   log "$part done"
 done
 log "total"

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pandas as pd
 
+from pvbench.benchmark.results import read_results
+
 ROOT = Path(__file__).resolve().parents[1]
 VENV = Path(sys.executable).parents[1]  # the environment the tests run in
 METHODS = {"oracle", "pvnet", "pvnet-vc", "pvnet-vc/plain", "pvnet+vc-head", "cos-pvnet", "cos-pvnet/plain"}
@@ -47,6 +49,10 @@ def test_benchmark_script_runs_every_model_and_protocol_and_resumes(tmp_path: Pa
     headline = pd.read_csv(ws / "results" / "headline-copy.csv")
     assert {"protocol", "object", "method", "metric", "value", "ci_low", "ci_high", "seeds"} <= set(headline.columns)
     assert set(headline["method"]) >= {"pvnet", "pvnet-vc", "cos-pvnet"}
+    # the part's rows are kept apart, and the headline tabled from the part files is the workspace's own
+    part = read_results(ws / "results" / "parts" / "duck-seed0.csv.gz")
+    assert len(part) == len(df) and set(part["method"]) == METHODS
+    assert (ws / "results" / "headline-copy.csv").read_bytes() == (ws / "results" / "headline.csv").read_bytes()
 
     # a second run with VARIANTS: the finished pvnet is kept as it is (its training resumes to nothing) and
     # re-scored the same, the missing cos-pvnet is retrained and re-scored, every other model and row (the
@@ -69,4 +75,6 @@ def test_benchmark_script_runs_every_model_and_protocol_and_resumes(tmp_path: Pa
         return kept.sort_values(cols).reset_index(drop=True)
 
     assert rows(again).equals(rows(df))
+    # the part file after a partial re-score: still every model's rows
+    assert len(read_results(ws / "results" / "parts" / "duck-seed0.csv.gz")) == len(df)
     assert "VARIANTS: unknown model 'pvnet-x'" in _run(ws, rc=2, VARIANTS="pvnet-x")

@@ -124,3 +124,76 @@ def test_cli_main_leaves_sys_argv_alone(tmp_path: Path, capsys) -> None:
     assert "start at" in capsys.readouterr().out
     assert main(["tables", "--results", str(tmp_path / "none.csv")]) == 2
     assert "pvbench tables: error: " in capsys.readouterr().err
+
+
+def test_several_results_files_table_as_the_one_file_that_holds_them_all(tmp_path: Path) -> None:
+    df = fake_results()
+    write_results(tmp_path / "all" / "results.csv", df)
+    # two parts, as two benchmark parts would keep them: each with the oracle's rows, one compressed
+    for name, variants in (("a.csv", ["oracle", "pvnet"]), ("b.csv.gz", ["oracle", "pvnet-vc", "cos-pvnet"])):
+        write_results(tmp_path / "parts" / name, df[df["variant"].isin(variants)])
+    parts = [tmp_path / "parts" / "a.csv", tmp_path / "parts" / "b.csv.gz"]
+    whole = write_tables(tmp_path / "all" / "results.csv", tmp_path / "whole")
+    merged = write_tables(parts, tmp_path / "merged")
+    assert [p.relative_to(whole.out) for p in whole.files] == [p.relative_to(merged.out) for p in merged.files]
+    for a, b in zip(whole.files, merged.files):
+        assert a.read_bytes() == b.read_bytes(), a.name
+
+
+def test_a_compressed_results_file_is_the_same_bytes_for_the_same_rows(tmp_path: Path) -> None:
+    import gzip
+
+    df = fake_results()
+    write_results(tmp_path / "a.csv.gz", df)
+    write_results(tmp_path / "b.csv.gz", df.sample(frac=1.0, random_state=1))  # another row order
+    assert (tmp_path / "a.csv.gz").read_bytes() == (tmp_path / "b.csv.gz").read_bytes()
+    write_results(tmp_path / "c.csv", df)
+    assert gzip.decompress((tmp_path / "a.csv.gz").read_bytes()) == (tmp_path / "c.csv").read_bytes()
+    assert read_results(tmp_path / "a.csv.gz").equals(read_results(tmp_path / "c.csv"))
+
+
+def test_a_row_two_files_measured_differently_is_refused_and_several_files_need_an_out_folder(
+        tmp_path: Path) -> None:
+    from pvbench.benchmark.results import read_many
+
+    df = fake_results()
+    oracle = df[df["variant"] == "oracle"]
+    write_results(tmp_path / "a.csv", df)
+    later = oracle.copy()
+    later["time_s"] = 0.9  # the same targets scored again: another time, the same results
+    write_results(tmp_path / "b.csv", later)
+    assert len(read_many([tmp_path / "a.csv", tmp_path / "b.csv"])) == len(df)
+    changed = oracle.copy()
+    changed.loc[changed.index[3], "proj_px"] = 7.5
+    write_results(tmp_path / "c.csv", changed)
+    row = changed.loc[changed.index[3]]
+    with pytest.raises(PvbenchError, match=rf"a\.csv and .*c\.csv both hold the row protocol={row['protocol']}, "
+                                           rf"method=oracle, model=oracle-{row['object']}, object={row['object']}, "
+                                           rf"im_id={row['im_id']}, gt_id=0, with different results \(proj_px: "):
+        read_many([tmp_path / "a.csv", tmp_path / "c.csv"])
+    with pytest.raises(PvbenchError, match=r"2 results files: name the folder for their tables \(--out\)"):
+        write_tables([tmp_path / "a.csv", tmp_path / "b.csv"])
+    with pytest.raises(PvbenchError, match=r"nothing\.csv: results file not found"):
+        read_many([tmp_path / "a.csv", tmp_path / "nothing.csv"])
+
+
+def test_a_compact_file_gives_the_same_headline_figures_in_a_fraction_of_the_bytes(tmp_path: Path) -> None:
+    import numpy as np
+
+    df = fake_results()
+    rng = np.random.default_rng(3)
+    for c in ("add_m", "adds_m", "addss_m", "proj_px", "re_deg", "te_m", "kp_err_px", "time_s", "net_ms"):
+        df[c] = df[c] * rng.uniform(0.5, 1.5, len(df))  # numbers with every digit in use
+    write_results(tmp_path / "full" / "results.csv.gz", df)
+    write_results(tmp_path / "compact" / "results.csv.gz", df, compact=True)
+    small = read_results(tmp_path / "compact" / "results.csv.gz")
+    assert (small["R_est"] == "").all() and (small["t_est_m"] == "").all()
+    assert np.allclose(small["proj_px"], read_results(tmp_path / "full" / "results.csv.gz")["proj_px"], rtol=1e-3)
+    assert (tmp_path / "compact" / "results.csv.gz").stat().st_size < 0.6 * (tmp_path / "full" / "results.csv.gz").stat().st_size
+    a = write_tables(tmp_path / "full" / "results.csv.gz")
+    b = write_tables(tmp_path / "compact" / "results.csv.gz")
+    assert (a.out / "headline.csv").read_bytes() == (b.out / "headline.csv").read_bytes()
+    # and the two read together: the same rows, kept once
+    from pvbench.benchmark.results import read_many
+
+    assert len(read_many([tmp_path / "full" / "results.csv.gz", tmp_path / "compact" / "results.csv.gz"])) == len(df)
