@@ -84,14 +84,24 @@ def init_from(model: nn.Module, path: Path, *, objects: Sequence[str], num_keypo
     rows of a ``pvnet-vc`` head of the same ``amodal`` setting and are copied, the
     rest keep their fresh init.
 
+    A network without amodal masks also starts one that predicts them (``--amodal``
+    from a plain ``pvnet``, e.g. its last layer trained with ``vc-head``): its seg,
+    vertex and confidence rows go to their places, and each object's amodal row
+    starts as the visible mask's log-odds (the object's seg row minus the
+    background's), so the amodal mask starts as the visible one.
+
+    Raises:
+        PvbenchError: the weights do not fit, or the checkpoint predicts amodal masks
+            and this network does not.
+
     Returns:
         the checkpoint's metadata.
     """
     loaded = load_checkpoint(path, objects=list(objects), num_classes=len(objects), num_keypoints=num_keypoints)
     theirs, ours = bool(loaded.meta.model_config.get("amodal", False)), bool(getattr(model.config, "amodal", False))
-    if theirs != ours:  # the head's rows would not line up
-        raise PvbenchError(f"{loaded.path}: its network {'predicts' if theirs else 'does not predict'} amodal masks "
-                           f"and this one {'does' if ours else 'does not'}; train both with the same --amodal setting")
+    if theirs and not ours:  # its amodal rows would land on the vertex rows
+        raise PvbenchError(f"{loaded.path}: its network predicts amodal masks and this one does not; "
+                           "train this one with --amodal too")
     own = model.state_dict()
     body = {k: v for k, v in loaded.model_state.items() if not k.startswith("head.")}
     own_body = {k for k in own if not k.startswith("head.")}
@@ -113,6 +123,19 @@ def init_from(model: nn.Module, path: Path, *, objects: Sequence[str], num_keypo
             src, dst = loaded.model_state.get(k), own.get(k)
             if src is None or dst is None or src.shape[1:] != dst.shape[1:]:
                 raise PvbenchError(f"{loaded.path}: its head '{k}' does not fit this network")
+            if ours and not theirs:
+                _copy_into_amodal_head(src, dst, len(objects))
+                continue
             rows = min(src.shape[0], dst.shape[0])
             dst[:rows].copy_(src[:rows])
     return loaded.meta
+
+
+def _copy_into_amodal_head(src: torch.Tensor, dst: torch.Tensor, c: int) -> None:
+    """A plain head's rows ``[seg | vertex | conf]`` into an amodal head's ``[seg | amodal | vertex | conf]``
+    (``c`` objects): the amodal rows are the seg rows' log-odds of each object against the background."""
+    seg = c + 1
+    dst[:seg].copy_(src[:seg])
+    dst[seg:seg + c].copy_(src[1:seg] - src[:1])
+    rest = min(src.shape[0] - seg, dst.shape[0] - seg - c)
+    dst[seg + c:seg + c + rest].copy_(src[seg:seg + rest])

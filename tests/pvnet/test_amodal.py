@@ -237,3 +237,27 @@ def test_the_amodal_weight_is_the_search_s_own(duck, duck_keypoints) -> None:
     assert abs(again["score"] - (first["score"] + 2.0 * first["amodal_extra"])) < 1e-12
     with pytest.raises(PvbenchError, match="amodal_extra_weight=-1"):
         SearchConfig(amodal_extra_weight=-1.0)
+
+
+def test_a_plain_network_starts_an_amodal_one_whose_amodal_mask_starts_as_the_visible_one(
+        data: Path, tmp_path: Path) -> None:
+    from pvbench.pvnet.strategies import init_from
+
+    plain_dir = tmp_path / "plain"
+    train(_opts(data, plain_dir, variant="pvnet-vc"))
+    plain, _ = load_model(plain_dir / CHECKPOINT_FILE)
+    amodal = create_model("pvnet-vc", **{**dataclasses.asdict(plain.config), "amodal": True})
+    init_from(amodal, plain_dir / CHECKPOINT_FILE, objects=("duck",), num_keypoints=plain.num_keypoints)
+    plain.eval(), amodal.eval()
+    x = torch.rand(2, 3, 32, 32, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        a, b = plain(x), amodal(x)
+    for name in ("seg", "vertex", "conf"):  # every plain row in its place
+        assert torch.equal(a[name], b[name]), name
+    visible = torch.softmax(a["seg"], dim=1)[:, 1:]
+    assert torch.allclose(torch.sigmoid(b["amodal"]), visible, atol=1e-5)
+    # and training it so: the last layer, with the amodal loss
+    out = tmp_path / "amodal-head"
+    train(_opts(data, out, strategy="vc-head", init_from=plain_dir / CHECKPOINT_FILE, variant="pvnet-vc",
+                overrides={"amodal": True}))
+    assert load_model(out / CHECKPOINT_FILE)[0].split_names == ["seg", "amodal", "vertex", "conf"]
