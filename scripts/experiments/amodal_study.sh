@@ -1,11 +1,14 @@
 #!/usr/bin/env bash
-# The amodal-mask study: `pvnet --amodal` on duck at the steps that hold the cpu profile's 30 minutes,
-# one model per seed, each scored by amodal_probe.py (the search choosing by the visible and by the
-# amodal mask, the same network outputs) on the benchmark's `lmo` test set and the lmo-like validation
-# set. Resumable: a finished model is skipped, an interrupted one resumed, a finished probe kept.
+# The amodal-mask study: `pvnet --amodal` at the steps that hold the cpu profile's 30 minutes, one model
+# per seed, each scored by amodal_probe.py (the search choosing by the visible and by the amodal mask, the
+# same network outputs) on the benchmark's `lmo` test set and the lmo-like validation set. Resumable: a
+# finished model is skipped, an interrupted one resumed, a finished probe kept.
 #
-#   bash scripts/experiments/amodal_study.sh                  # seeds 0, 1, 2 (about 40 minutes each here)
-#   SEEDS=0,2 STEPS=2700 bash scripts/experiments/amodal_study.sh
+#   bash scripts/experiments/amodal_study.sh                  # duck seeds 0, 1, 2 (10-40 minutes each)
+#   SEEDS=0,2 STEPS=2700 OBJ=cat bash scripts/experiments/amodal_study.sh
+#   MODE=head OBJ=cat SEEDS=0 bash scripts/experiments/amodal_study.sh
+#       # the amodal rows learnt as a last-layer fine-tuning of the benchmark's finished pvnet (the
+#       # strategy pvnet-vc is trained with, HEAD_STEPS steps), and that pvnet probed on the same sets
 #
 # The plain models it is compared with are the benchmark's (scripts/benchmark_cpu.sh, the same training
 # set and protocols under the same workspace).
@@ -18,7 +21,10 @@ OUT=${OUT:-workspace/exp-amodal}
 SEEDS=${SEEDS:-0,1,2}
 STEPS=${STEPS:-2700}
 COUNT=${COUNT:-60}
-OBJ=duck
+OBJ=${OBJ:-duck}
+MODE=${MODE:-full}
+HEAD_STEPS=${HEAD_STEPS:-1500}
+case "$MODE" in full|head) ;; *) echo "MODE: '$MODE'; expected full or head" >&2; exit 2;; esac
 start=$(date +%s)
 log() { echo "== $(date -u +%T) ($(( ($(date +%s) - start) / 60 )) min) $*"; }
 
@@ -41,19 +47,37 @@ EOF
 mkdir -p "$OUT/protocols"
 ln -sfn "$(realpath "$PVBENCH_WORKSPACE/protocols/lmo")" "$OUT/protocols/lmo"
 
+# probe MODEL NAME SET MASKS: amodal_probe.py's verdicts in $OUT/NAME-SET.json (kept when there)
+probe() {
+  local res="$OUT/$2-$3.json"
+  [ -f "$res" ] && { log "$2: $3 probe kept"; return; }
+  log "$2: probe on $3 ($4)"
+  "$VENV/bin/python" scripts/experiments/amodal_probe.py "$1" "$OUT/protocols" "$OBJ" "$3" "$COUNT" "$res.part" "$4" \
+    | tee "$OUT/$2-$3.txt"
+  mv "$res.part" "$res"
+}
+
 for seed in ${SEEDS//,/ }; do
-  model="$OUT/models/pvnet-amodal-$OBJ-cpu-seed$seed"
-  again=(); [ -f "$model/checkpoint.pt" ] && again=(--resume)
-  log "seed $seed: pvnet --amodal, $STEPS steps"
-  "$PV" train --variant pvnet --objects "$OBJ" --data "$data" --seed "$seed" --profile cpu --amodal \
-    --steps "$STEPS" --out "$model" --no-progress "${again[@]}"
-  for set in lmo lmo-val; do
-    res="$OUT/seed$seed-$set.json"
-    [ -f "$res" ] && { log "seed $seed: $set probe kept"; continue; }
-    log "seed $seed: probe on $set"
-    "$VENV/bin/python" scripts/experiments/amodal_probe.py "$model" "$OUT/protocols" "$OBJ" "$set" "$COUNT" "$res.part" \
-      | tee "$OUT/seed$seed-$set.txt"
-    mv "$res.part" "$res"
-  done
+  sfx=""; [ "$seed" != 0 ] && sfx="-seed$seed"
+  again=()
+  if [ "$MODE" = full ]; then
+    name="seed$seed"; [ "$OBJ" != duck ] && name="$OBJ-seed$seed"
+    model="$OUT/models/pvnet-amodal-$OBJ-cpu-seed$seed"
+    [ -f "$model/checkpoint.pt" ] && again=(--resume)
+    log "seed $seed: pvnet --amodal, $STEPS steps"
+    "$PV" train --variant pvnet --objects "$OBJ" --data "$data" --seed "$seed" --profile cpu --amodal \
+      --steps "$STEPS" --out "$model" --no-progress "${again[@]}"
+  else
+    name="head-$OBJ-seed$seed"
+    plain="$PVBENCH_WORKSPACE/models/pvnet-$OBJ-cpu$sfx"
+    [ -f "$plain/checkpoint.pt" ] || { echo "$plain: no trained pvnet (run scripts/benchmark_cpu.sh first)" >&2; exit 2; }
+    model="$OUT/models/pvnet-amodal-head-$OBJ-cpu-seed$seed"
+    [ -f "$model/checkpoint.pt" ] && again=(--resume)
+    log "seed $seed: the amodal rows as a last-layer fine-tuning of $plain, $HEAD_STEPS steps"
+    "$PV" train --variant pvnet --objects "$OBJ" --data "$data" --seed "$seed" --profile cpu --amodal \
+      --strategy vc-head --init-from "$plain" --steps "$HEAD_STEPS" --out "$model" --no-progress "${again[@]}"
+    for set in lmo lmo-val; do probe "$plain" "plain-$OBJ-seed$seed" "$set" visible; done
+  fi
+  for set in lmo lmo-val; do probe "$model" "$name" "$set" visible,amodal; done
 done
 log "total"
