@@ -142,8 +142,8 @@ def write_results(path: str | Path, df: pd.DataFrame, compact: bool = False) -> 
     where ``path`` ends in ``.gz`` (the same bytes for the same rows: no time stamp in the header).
 
     ``compact``: a file small enough to keep in a repository (a benchmark part's rows, about a
-    quarter of the size): numbers to 4 significant digits and the estimated poses left out (``R_est``,
-    ``t_est_m`` empty); the pass verdicts are kept as they were decided, so every table's rates are
+    third of the compressed full file): numbers to 4 significant digits and the estimated poses
+    left out (``R_est``, ``t_est_m`` empty); the pass verdicts are kept as they were decided, so every table's rates are
     the same as from the full file, and the error medians and curves the same to about 0.05%.
     """
     missing = [c for c in COLUMNS if c not in df.columns]
