@@ -7,7 +7,8 @@ always the same image: test sets are rendered per object (one target per
 image) with the seed ``protocol.seed + obj_id``, so ``--count`` only says how
 many of that fixed sequence are used (the first N).
 :meth:`Protocol.render_config` is the :class:`~pvbench.render.config.RenderConfig`
-of one object's test set.
+of one object's test set, and :meth:`Protocol.render_test_set` (``pvbench render --protocol NAME``)
+renders it.
 
 A real LINEMOD / Occlusion-LINEMOD folder in BOP format is a protocol too:
 :func:`bop_protocol` (``pvbench evaluate --bop-dir DIR``) scores every target
@@ -124,6 +125,33 @@ class Protocol:
             objects=(obj_name,), occlusion=self.occlusion, occluder_kinds=self.occluder_kinds,
             one_per_image=True, seed=self.seed + obj_id, scene=self.scene, env=self.env,
         )
+
+    def render_test_set(self, obj_name: str, obj_id: int, count: int | None = None, *, root: Path | None = None,
+                        out: Path | None = None, workers: int = 1, backend: str = "auto",
+                        rerender: bool = False) -> Path:
+        """Render what is missing of the first ``count`` (default: the protocol's) test images of
+        ``obj_name``: the images ``pvbench evaluate`` scores. Returns the dataset folder: ``out``, or
+        :meth:`dataset_dir` under ``root``.
+
+        Raises:
+            PvbenchError: for real BOP data, an object the protocol does not contain, or a folder
+                rendered with other settings (``rerender`` renders it again).
+        """
+        from pvbench.render.generate import ConfigMismatch, RenderJob
+        from pvbench.render.generate import run as run_render
+
+        config = self.render_config(obj_name, obj_id)
+        folder = Path(out) if out is not None else self.dataset_dir(obj_name, root)
+        try:
+            run_render(RenderJob(config, folder, {"test": count or self.count}, workers, backend,
+                                 overwrite=rerender))
+        except ConfigMismatch as exc:
+            raise PvbenchError(
+                f"protocol '{self.name}': the test set of {obj_name} in {folder} was rendered with other settings "
+                f"({exc.differences}), by an older pvbench or another backend; render it again (--rerender for "
+                "evaluate, --overwrite for render); results scored on the old set are not comparable with new ones"
+            ) from None
+        return folder
 
     def dataset_dir(self, obj_name: str, root: Path | None = None) -> Path:
         """Where the test set of ``obj_name`` lives: ``bop_dir``, or

@@ -121,25 +121,6 @@ def _select_protocols(names: Sequence[str] | None, bop_dir: Path | None, bop_spl
     return protocols
 
 
-def _render_protocol_set(protocol: Protocol, obj_name: str, obj_id: int, count: int, root: Path,
-                         workers: int, backend: str, rerender: bool) -> Path:
-    """Render the first ``count`` test images of ``obj_name`` under ``protocol`` (what is missing); the folder."""
-    from pvbench.render.generate import ConfigMismatch, RenderJob
-    from pvbench.render.generate import run as run_render
-
-    out = protocol.dataset_dir(obj_name, root)
-    try:
-        run_render(RenderJob(protocol.render_config(obj_name, obj_id), out, {"test": count}, workers, backend,
-                             overwrite=rerender))
-    except ConfigMismatch as exc:
-        raise PvbenchError(
-            f"protocol '{protocol.name}': the test set of {obj_name} in {out} was rendered with other settings "
-            f"({exc.differences}), by an older pvbench or another backend; pass --rerender to render it again "
-            "(results scored on the old set are not comparable with new ones)"
-        ) from None
-    return out
-
-
 def _check_filters(pixel_filter: str | None, also: Sequence[str]) -> tuple[str | None, tuple[str, ...]]:
     """Validated ``(override, ablation filters)``: registered pixel-filter names."""
     from pvbench.pvnet.filters import PIXEL_FILTERS
@@ -417,8 +398,8 @@ def _protocol_jobs(protocol: Protocol, objects: list[str], models: list[_Model],
                     protocol.check_object(obj)  # raises with the list of the protocol's objects
                 skipped.append(f"{protocol.name}/{obj} (not in the protocol)")
                 continue
-            data_root = _render_protocol_set(protocol, obj, obj_id, count or protocol.count, root, workers, backend,
-                                             rerender)
+            data_root = protocol.render_test_set(obj, obj_id, count, root=root, workers=workers, backend=backend,
+                                                 rerender=rerender)
             split = "test"
         jobs.append(_Job(protocol.name, protocol.reference_dataset, data_root, split, obj_id,
                          tuple((m.variant, m.folder.name, m.folder) for m in models if obj in m.objects)))

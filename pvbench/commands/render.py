@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = parser
     p.add_argument("--objects", default="duck,cat", help="target objects, comma-separated (duck,cat)")
     p.add_argument("--occlusion", default="0.4", help="fraction of each target hidden: 0.4, or a range 0.2:0.6 (0.4)")
-    p.add_argument("--count", type=int, default=100, help="images per split (100)")
+    p.add_argument("--count", type=int, default=None, help="images per split (100; with --protocol: the protocol's own, 60)")
     p.add_argument("--split", default="train,test", help="splits to render: train, test or train,test (both)")
     p.add_argument("--out", type=Path, help="output folder (default: $PVBENCH_WORKSPACE/datasets/<objects>-occ<occ>)")
     p.add_argument("--seed", type=int, default=0, help="dataset seed (0)")
@@ -112,6 +112,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "roughness and normal maps), a folder of your own texture sets, or none: vertex-colour "
                         "patterns (the default)")
     p.add_argument("--no-check", action="store_true", help="skip the dataset check at the end")
+    p.add_argument("--protocol", metavar="NAME",
+                   help="render a benchmark protocol's test set of each of --objects instead (lm, lmo, occ-mixed, "
+                        "robot-land, ...): the images `pvbench evaluate` scores, into the workspace's "
+                        "protocols/NAME/OBJECT (or --out, for one object); the protocol fixes the scene, so only "
+                        f"{', '.join('--' + o.replace('_', '-') for o in PROTOCOL_OPTIONS)} go with it")
+
+
+#: the options that go with ``--protocol`` (every other one is the protocol's to set)
+PROTOCOL_OPTIONS = ("objects", "count", "split", "out", "workers", "backend", "overwrite", "preview", "no_check")
 
 
 #: ``--lights`` maximum (pyrender's shader takes four lights of each kind)
@@ -283,12 +292,15 @@ def build_config(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from pvbench.dataset.check import CheckConfig, check_dataset
     from pvbench.render.backgrounds import make_backgrounds
     from pvbench.render.generate import RenderJob
     from pvbench.render.generate import run as run_job
     from pvbench.workspace import dataset_dir
 
+    if args.protocol:
+        return _run_protocol(args)
+    if args.count is None:
+        args.count = 100
     cfg = build_config(args)
     if args.backgrounds:
         make_backgrounds(args.backgrounds)  # a folder without images fails here, before anything is written
@@ -318,6 +330,57 @@ def run(args: argparse.Namespace) -> int:
         print(f"{total} images in {summary.seconds:.1f}s ({total / summary.seconds:.1f} img/s) -> {out}")
     else:
         print(f"nothing to do: {out} is complete")
+    return _check_and_preview(args, out, splits, cfg.scene, cfg.camera.width)
+
+
+def _run_protocol(args: argparse.Namespace) -> int:
+    """``--protocol NAME``: each object's test set under a registered protocol, as ``evaluate`` renders it."""
+    from pvbench.benchmark.protocols import PROTOCOLS, get_protocol
+    from pvbench.objects import LINEMOD_IDS
+
+    defaults = argparse.ArgumentParser()
+    add_arguments(defaults)
+    given = [k for k, v in vars(defaults.parse_args([])).items()
+             if k not in PROTOCOL_OPTIONS and k != "protocol" and getattr(args, k, v) != v]
+    if given:
+        raise PvbenchError(f"--protocol {args.protocol} fixes the scene; drop "
+                           f"{', '.join('--' + k.replace('_', '-') for k in given)} (with --protocol only "
+                           f"{', '.join('--' + o.replace('_', '-') for o in PROTOCOL_OPTIONS)} apply)")
+    if args.protocol not in PROTOCOLS:
+        raise PvbenchError(f"--protocol '{args.protocol}': no such protocol; known: {', '.join(PROTOCOLS.names())}")
+    protocol = get_protocol(args.protocol)
+    if protocol.is_real:
+        raise PvbenchError(f"--protocol {protocol.name} is real BOP data in {protocol.bop_dir}; there is nothing to render")
+    if args.split not in (defaults.get_default("split"), "test"):
+        raise PvbenchError(f"--split '{args.split}': a protocol has a test split only (--split test)")
+    if args.count is not None and args.count < 1:
+        raise PvbenchError(f"--count must be >= 1, got {args.count}")
+    objects = [o.strip() for o in args.objects.split(",") if o.strip()]
+    if not objects:
+        raise PvbenchError("--objects: no object named")
+    for obj in objects:
+        protocol.check_object(obj)  # names the protocol's objects
+        if obj not in LINEMOD_IDS:
+            raise PvbenchError(f"--objects: '{obj}' has no LINEMOD id; known: {', '.join(LINEMOD_IDS)}")
+    if args.out is not None and len(objects) > 1:
+        raise PvbenchError(f"--out {args.out} holds one object's test set; name one object, or leave --out out "
+                           f"(each goes to the workspace's protocols/{protocol.name}/OBJECT)")
+    if args.preview is not None and len(objects) > 1:
+        raise PvbenchError(f"--preview {args.preview} shows one object's test set; name one object")
+    ok = True
+    for obj in objects:
+        out = protocol.render_test_set(obj, LINEMOD_IDS[obj], args.count, out=args.out, workers=args.workers,
+                                       backend=args.backend, rerender=args.overwrite)
+        print(f"{protocol.name}/{obj}: {args.count or protocol.count} test images -> {out}")
+        width = protocol.render_config(obj, LINEMOD_IDS[obj]).camera.width
+        ok &= _check_and_preview(args, out, ["test"], protocol.scene, width) == 0
+    return 0 if ok else 1
+
+
+def _check_and_preview(args: argparse.Namespace, out: Path, splits: list[str], scene: str, width: int) -> int:
+    """The dataset check (unless --no-check) and the preview sheet (--preview); 0 when the check passed."""
+    from pvbench.dataset.check import CheckConfig, check_dataset
+
     ok = True
     if not args.no_check:
         for split in splits:
@@ -328,8 +391,8 @@ def run(args: argparse.Namespace) -> int:
     if args.preview:
         from pvbench.render.preview import contact_sheet
 
-        if cfg.scene == "robot":  # one annotated frame, full size
-            contact_sheet(out, splits[0], args.preview, count=1, columns=1, tile_width=cfg.camera.width)
+        if scene == "robot":  # one annotated frame, full size
+            contact_sheet(out, splits[0], args.preview, count=1, columns=1, tile_width=width)
         else:
             contact_sheet(out, splits[0], args.preview)
         print(f"preview: {args.preview}")

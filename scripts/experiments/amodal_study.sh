@@ -32,16 +32,7 @@ data="$PVBENCH_WORKSPACE/datasets/$OBJ-train"
 log "training set (the benchmark's: 1,600 images, occlusion 0:0.6)"
 "$PV" render --objects "$OBJ" --occlusion 0:0.6 --split train --count 1600 --out "$data" --workers 2 --no-check
 log "test sets: the benchmark's lmo protocol and the lmo-like validation set"
-"$VENV/bin/python" - "$OBJ" "$COUNT" <<'EOF'
-import sys
-from pvbench.benchmark.protocols import parse_protocols
-from pvbench.benchmark.run import _render_protocol_set
-from pvbench.objects import LINEMOD_IDS
-
-obj, count = sys.argv[1], int(sys.argv[2])
-for p in parse_protocols(["lmo"]):
-    _render_protocol_set(p, obj, LINEMOD_IDS[obj], count, None, 1, "auto", False)  # one worker: no process pool for a script read from stdin
-EOF
+"$PV" render --protocol lmo --objects "$OBJ" --count "$COUNT" --workers 2 --no-check
 "$PV" render --objects "$OBJ" --occlusion 0.2:0.7 --occluders objects --one-per-image --seed 7009 \
   --split test --count "$COUNT" --out "$OUT/protocols/lmo-val/$OBJ" --workers 2 --no-check
 mkdir -p "$OUT/protocols"

@@ -107,3 +107,52 @@ def test_parse_reference(text: str | None, expected: str | None) -> None:
 def test_parse_reference_refuses_other_names() -> None:
     with pytest.raises(PvbenchError, match="--bop-reference 'ycbv': expected LINEMOD, LM-O, none or auto"):
         parse_reference("ycbv")
+
+
+def _tree(folder: Path) -> dict[str, bytes]:
+    """Every file under ``folder`` but the manifest (it records timings), by relative path."""
+    return {str(f.relative_to(folder)): f.read_bytes() for f in sorted(folder.rglob("*"))
+            if f.is_file() and f.name != "pvbench_manifest.json"}
+
+
+def test_render_protocol_writes_the_images_evaluate_scores(tmp_path: Path, monkeypatch, capsys) -> None:
+    from pvbench.cli import main
+
+    monkeypatch.setenv("PVBENCH_WORKSPACE", str(tmp_path / "ws"))
+    lmo = get_protocol("lmo")
+    # what `pvbench evaluate` renders: the protocol's folder in the workspace
+    scored = lmo.render_test_set("duck", LINEMOD_IDS["duck"], 2)
+    assert scored == tmp_path / "ws" / "protocols" / "lmo" / "duck"
+    assert main(["render", "--protocol", "lmo", "--objects", "duck", "--count", "2", "--out", str(tmp_path / "cli")]) == 0
+    assert "OK: 0 errors" in capsys.readouterr().out
+    cli = _tree(tmp_path / "cli")
+    assert any(k.endswith(".png") for k in cli) and cli == _tree(scored)
+    # the default folder is evaluate's: complete already, nothing rendered again
+    assert main(["render", "--protocol", "lmo", "--objects", "duck", "--count", "2", "--no-check"]) == 0
+    assert "lmo/duck: 2 test images -> " in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--protocol", "lm", "--objects", "duck", "--occlusion", "0.3"], "fixes the scene; drop --occlusion"),
+    (["--protocol", "lm", "--objects", "duck", "--seed", "4", "--size", "320x240"], "drop --seed, --size"),
+    (["--protocol", "nope", "--objects", "duck"], "'nope': no such protocol; known: lm, lmo"),
+    (["--protocol", "lm", "--objects", "banana"], "has no object 'banana'; it contains: ape"),
+    (["--protocol", "lm", "--objects", "duck,cat", "--out", "x"], "holds one object's test set"),
+    (["--protocol", "lm", "--objects", "duck", "--split", "train"], "a protocol has a test split only"),
+    (["--protocol", "lm", "--objects", "duck", "--count", "0"], "--count must be >= 1, got 0"),
+])
+def test_render_protocol_refuses_what_the_protocol_fixes(argv: list[str], message: str, tmp_path: Path,
+                                                         monkeypatch, capsys) -> None:
+    from pvbench.cli import main
+
+    monkeypatch.setenv("PVBENCH_WORKSPACE", str(tmp_path / "ws"))
+    monkeypatch.chdir(tmp_path)
+    assert main(["render", *argv]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "ws").exists() and not (tmp_path / "x").exists()  # nothing written
+
+
+def test_render_protocol_refuses_real_bop_data(tmp_path: Path) -> None:
+    p = bop_protocol(make_bop_folder(tmp_path / "bop", [[LINEMOD_IDS["duck"]]]), reference=None)
+    with pytest.raises(PvbenchError, match="is real BOP data in .* it is not rendered"):
+        p.render_test_set("duck", LINEMOD_IDS["duck"], 2)
