@@ -98,10 +98,15 @@ class PVNetDecoder(nn.Module):
         self.fuse2 = conv_bn_act(d4 + c_s2, d2, leaky=True)
         self.fuse1 = conv_bn_act(d2 + c_image, d1, leaky=True)
         self.out_channels = d1
+        #: channels of the stride-4 features (``forward(..., with_s4=True)``)
+        self.s4_channels = d4
 
-    def forward(self, deep: Tensor, s8: Tensor, s4: Tensor, s2: Tensor, image: Tensor) -> Tensor:
-        """Fuse skips from coarse to fine; returns ``(B, out_channels, H, W)``."""
+    def forward(self, deep: Tensor, s8: Tensor, s4: Tensor, s2: Tensor, image: Tensor,
+                with_s4: bool = False) -> Tensor | tuple[Tensor, Tensor]:
+        """Fuse skips from coarse to fine; returns ``(B, out_channels, H, W)``, and with ``with_s4`` also
+        the stride-4 features ``(B, s4_channels, H/4, W/4)``."""
         y = self.fuse8(torch.cat([deep, s8], dim=1))
-        y = self.fuse4(torch.cat([_up_to(y, s4), s4], dim=1))
-        y = self.fuse2(torch.cat([_up_to(y, s2), s2], dim=1))
-        return self.fuse1(torch.cat([_up_to(y, image), image], dim=1))
+        y4 = self.fuse4(torch.cat([_up_to(y, s4), s4], dim=1))
+        y = self.fuse2(torch.cat([_up_to(y4, s2), s2], dim=1))
+        y = self.fuse1(torch.cat([_up_to(y, image), image], dim=1))
+        return (y, y4) if with_s4 else y

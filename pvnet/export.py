@@ -85,8 +85,8 @@ class _Outputs(nn.Module):
 
 
 def _output_names(net: nn.Module) -> tuple[str, ...]:
-    names = getattr(net, "split_names", None)
-    if names is not None:  # the network's outputs, in its head's order
+    names = getattr(net, "output_names", None)
+    if names is not None:  # the network's outputs, in its order
         return tuple(names)
     return ("seg", "vertex", "conf") if getattr(net, "conf_range", None) is not None else ("seg", "vertex")
 

@@ -25,7 +25,12 @@
 
 The output channel layout of the head conv is ``[seg | amodal | vertex | conf]``
 (``amodal`` only where configured, so a ``pvnet`` head's rows stay the leading
-rows of a ``pvnet-vc`` head of the same configuration).
+rows of a ``pvnet-vc`` head of the same configuration). With
+``NetConfig.amodal_branch`` the amodal mask comes from a branch of its own
+instead (:class:`AmodalBranch`: two convolutions on the decoder's stride-4
+features, its input detached, so its loss trains the branch alone and the
+rest of the network learns as it would without it); the head then has the
+plain layout ``[seg | vertex | conf]``.
 
 The variants built from it (and their options) are registered in
 :mod:`pvbench.pvnet.variants`.
@@ -50,16 +55,19 @@ from pathlib import Path
 from typing import Any, Literal
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from pvbench.errors import PvbenchError
 
-from .decoder import PVNetDecoder, pvnet_bottleneck
+from .decoder import PVNetDecoder, conv_bn_act, pvnet_bottleneck
 from .resnet import ResNet18Encoder, load_backbone_weights, scaled_channels
 
-__all__ = ["ConfActivation", "NetConfig", "OUTPUT_STRIDE", "VotingNet"]
+__all__ = ["AmodalBranch", "ConfActivation", "NetConfig", "OUTPUT_STRIDE", "VotingNet"]
 
 OUTPUT_STRIDE = 8
+#: the seed of the amodal branch's initial weights (drawn apart from the global generator)
+AMODAL_BRANCH_SEED = 1729
 ConfActivation = Literal["sigmoid", "tanh"]
 _CONF_RANGES: dict[str, tuple[float, float]] = {"sigmoid": (0.0, 1.0), "tanh": (-1.0, 1.0)}
 
@@ -76,6 +84,8 @@ class NetConfig:
         backbone_weights: optional torchvision-layout ResNet-18 state dict
             file loaded into the encoder (width 1.0, 3 channels only).
         amodal: also predict each object's amodal mask (the ``amodal`` output).
+        amodal_branch: predict it with :class:`AmodalBranch` (needs ``amodal``),
+            not with rows of the shared head.
     """
 
     num_keypoints: int = 9
@@ -84,6 +94,7 @@ class NetConfig:
     in_channels: int = 3
     backbone_weights: str | Path | None = None
     amodal: bool = False
+    amodal_branch: bool = False
 
     def __post_init__(self) -> None:
         for name in ("num_keypoints", "num_classes", "in_channels"):
@@ -98,6 +109,15 @@ class NetConfig:
             )
         if not isinstance(self.amodal, bool):
             raise PvbenchError(f"network config 'amodal' must be true or false, got {self.amodal!r}")
+        if not isinstance(self.amodal_branch, bool):
+            raise PvbenchError(f"network config 'amodal_branch' must be true or false, got {self.amodal_branch!r}")
+        if self.amodal_branch and not self.amodal:
+            raise PvbenchError("network config 'amodal_branch' predicts the amodal mask: it needs 'amodal' too")
+
+    @property
+    def head_amodal(self) -> bool:
+        """The amodal mask is rows of the shared 1x1 head (``amodal`` without ``amodal_branch``)."""
+        return self.amodal and not self.amodal_branch
 
     @classmethod
     def from_kwargs(cls, cfg: Mapping[str, Any]) -> NetConfig:
@@ -109,6 +129,30 @@ class NetConfig:
                 f"unknown network config {', '.join(unknown)}; known: {', '.join(sorted(known))}"
             )
         return cls(**cfg)
+
+
+class AmodalBranch(nn.Module):
+    """Each object's amodal-mask logits from the decoder's stride-4 features.
+
+    Two 3x3 conv-BN-LeakyReLU layers (the second dilated by 2, for the context
+    a hidden part needs) and a 1x1 conv to ``num_classes`` logits, upsampled
+    bilinearly to the image. Its input is detached: the amodal loss trains
+    the branch only, so the rest of the network learns as without it.
+    ``(B, c_in, H/4, W/4)`` -> ``(B, num_classes, H, W)``.
+    """
+
+    #: channels of the branch's two convolutions
+    CHANNELS = 32
+
+    def __init__(self, c_in: int, num_classes: int) -> None:
+        super().__init__()
+        c = self.CHANNELS
+        self.body = nn.Sequential(conv_bn_act(c_in, c, leaky=True), conv_bn_act(c, c, dilation=2, leaky=True))
+        self.out = nn.Conv2d(c, num_classes, 1)
+
+    def forward(self, features: Tensor, size: tuple[int, int]) -> Tensor:
+        y = self.out(self.body(features.detach()))
+        return F.interpolate(y, size=size, mode="bilinear", align_corners=False)
 
 
 class VotingNet(nn.Module):
@@ -138,7 +182,7 @@ class VotingNet(nn.Module):
         self.conf_activation = conf_activation
         k, c = config.num_keypoints, config.num_classes
         self.num_keypoints, self.num_classes = k, c
-        self.split_names = (["seg"] + (["amodal"] if config.amodal else []) + ["vertex"]
+        self.split_names = (["seg"] + (["amodal"] if config.head_amodal else []) + ["vertex"]
                             + (["conf"] if conf_activation else []))
         sizes = {"seg": c + 1, "amodal": c, "vertex": 2 * k * c, "conf": k * c}
         self.split_sizes = [sizes[n] for n in self.split_names]
@@ -157,6 +201,11 @@ class VotingNet(nn.Module):
         )
         self.refine: nn.Module = refine(self.decoder.out_channels) if refine else nn.Identity()
         self.head = nn.Conv2d(self.decoder.out_channels, sum(self.split_sizes), 1)
+        self.amodal_branch: AmodalBranch | None = None
+        if config.amodal_branch:  # built last, on a generator of its own: the other layers start as without it
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(AMODAL_BRANCH_SEED)
+                self.amodal_branch = AmodalBranch(self.decoder.s4_channels, c)
         if config.backbone_weights is not None:
             load_backbone_weights(self.encoder, config.backbone_weights)
         if self.channels_last:
@@ -168,6 +217,15 @@ class VotingNet(nn.Module):
     #: cores prefer it. Inputs are converted on entry; outputs are returned in
     #: the usual contiguous NCHW layout.
     channels_last = True
+
+    @property
+    def output_names(self) -> tuple[str, ...]:
+        """The names of :meth:`forward`'s outputs: the head's (:attr:`split_names`), with the branch's
+        ``amodal`` after ``seg`` where there is one."""
+        names = list(self.split_names)
+        if self.amodal_branch is not None:
+            names.insert(1, "amodal")
+        return tuple(names)
 
     @property
     def conf_range(self) -> tuple[float, float] | None:
@@ -209,6 +267,11 @@ class VotingNet(nn.Module):
         if self.channels_last:
             image = image.contiguous(memory_format=torch.channels_last)
         f = self.encoder(image)
-        y = self.decoder(self.bottleneck(f.out), f.s8, f.s4, f.s2, image)
-        return self._split(self.head(self.refine(y)).contiguous())
+        if self.amodal_branch is None:
+            y = self.decoder(self.bottleneck(f.out), f.s8, f.s4, f.s2, image)
+            return self._split(self.head(self.refine(y)).contiguous())
+        y, y4 = self.decoder(self.bottleneck(f.out), f.s8, f.s4, f.s2, image, with_s4=True)
+        out = self._split(self.head(self.refine(y)).contiguous())
+        amodal = self.amodal_branch(y4, tuple(image.shape[-2:])).contiguous()
+        return {"seg": out.pop("seg"), "amodal": amodal, **out}
 

@@ -260,7 +260,7 @@ class Predictor:
             raise PvbenchError(f"{checkpoint}: refine '{refine}' fits the outline of a second-pass crop's mask; it needs "
                                f"the two-stage pipeline of a model trained on object-centric crops (--object-crop)")
         self.refine, self.contour, self.joint, self.search = refine, contour, joint, search
-        outputs = exported["outputs"] if exported else getattr(self.model, "split_names", ())
+        outputs = exported["outputs"] if exported else getattr(self.model, "output_names", ())
         if choice_mask not in CHOICE_MASKS:
             raise PvbenchError(f"unknown choice_mask {choice_mask!r}; known: {', '.join(CHOICE_MASKS)}")
         if choice_mask == "amodal" and "amodal" not in outputs:

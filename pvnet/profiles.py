@@ -169,6 +169,9 @@ class Profile:
             ``amodal``, learnt from the datasets' ``mask``; the rotation search
             then compares its candidates' silhouettes with it). Neither paper
             has it; off by default.
+        amodal_branch: predict the amodal mask by a branch of its own whose
+            loss does not train the rest of the network (``NetConfig``'s
+            ``amodal_branch``; needs ``amodal``).
         source: where the settings come from.
     """
 
@@ -202,6 +205,7 @@ class Profile:
     vector_beta: float = 1.0
     proxy_weight: float = 0.0
     amodal: bool = False
+    amodal_branch: bool = False
     source: str = ""
 
     def __post_init__(self) -> None:
@@ -250,6 +254,10 @@ class Profile:
             raise self._fail(f"proxy_weight must be >= 0, got {self.proxy_weight!r}")
         if not isinstance(self.amodal, bool):
             raise self._fail(f"amodal must be true or false, got {self.amodal!r}")
+        if not isinstance(self.amodal_branch, bool):
+            raise self._fail(f"amodal_branch must be true or false, got {self.amodal_branch!r}")
+        if self.amodal_branch and not self.amodal:
+            raise self._fail("amodal_branch predicts the amodal mask: it needs amodal too")
         if not 0.0 <= self.ema_decay < 1.0:
             raise self._fail(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
         if self.num_workers < 0 or self.warmup_steps < 0 or self.checkpoint_every < 0:

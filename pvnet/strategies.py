@@ -12,6 +12,15 @@
     (the ``tiny`` / ``cpu`` profiles keep their cosine schedule at 5e-3).
     Frozen layers are kept in eval mode, so their BatchNorm statistics do not
     move either: every frozen parameter and buffer stays bit-identical.
+``frozen-encoder``
+    Keep the (pretrained) encoder as it starts and train the rest.
+``amodal-branch``
+    Start from a trained network (``init_from``, required) and train its
+    amodal branch alone (``--amodal-branch``,
+    :class:`~pvbench.pvnet.networks.AmodalBranch`; a checkpoint without one
+    starts it fresh): every other weight stays bit-identical, so the poses
+    voted from it are the checkpoint's and only the rotation search's choice
+    can change.
 """
 
 from __future__ import annotations
@@ -29,11 +38,14 @@ from .checkpoint import CheckpointMeta, load_checkpoint
 
 __all__ = ["STRATEGIES", "STRATEGY_SETTINGS", "freeze_all_but", "init_from", "set_train_mode", "trainable_modules"]
 
-STRATEGIES = ("full", "vc-head", "frozen-encoder")
+STRATEGIES = ("full", "vc-head", "frozen-encoder", "amodal-branch")
 #: Profile settings a strategy changes (before the user's overrides).
-STRATEGY_SETTINGS: Mapping[str, Mapping[str, Any]] = {"full": {}, "vc-head": {"lr": 5e-3}, "frozen-encoder": {}}
+STRATEGY_SETTINGS: Mapping[str, Mapping[str, Any]] = {"full": {}, "vc-head": {"lr": 5e-3}, "frozen-encoder": {},
+                                                      "amodal-branch": {}}
 #: The modules that ``frozen-encoder`` trains: every top-level module of a variant but the encoder.
-BEYOND_ENCODER = ("bottleneck", "decoder", "refine", "head")
+BEYOND_ENCODER = ("bottleneck", "decoder", "refine", "head", "amodal_branch")
+#: the parameters of the amodal branch (a checkpoint without them starts a network with one fresh)
+BRANCH_PREFIX = "amodal_branch."
 
 
 def trainable_modules(strategy: str) -> tuple[str, ...] | None:
@@ -42,6 +54,8 @@ def trainable_modules(strategy: str) -> tuple[str, ...] | None:
         return ("head",)
     if strategy == "frozen-encoder":
         return BEYOND_ENCODER
+    if strategy == "amodal-branch":
+        return ("amodal_branch",)
     return None
 
 
@@ -88,7 +102,10 @@ def init_from(model: nn.Module, path: Path, *, objects: Sequence[str], num_keypo
     from a plain ``pvnet``, e.g. its last layer trained with ``vc-head``): its seg,
     vertex and confidence rows go to their places, and each object's amodal row
     starts as the visible mask's log-odds (the object's seg row minus the
-    background's), so the amodal mask starts as the visible one.
+    background's), so the amodal mask starts as the visible one. A network with
+    an amodal branch (``--amodal-branch``) has the plain head; from a checkpoint
+    without the branch its branch keeps its fresh init (``amodal-branch``
+    strategy).
 
     Raises:
         PvbenchError: the weights do not fit, or the checkpoint predicts amodal masks
@@ -98,13 +115,17 @@ def init_from(model: nn.Module, path: Path, *, objects: Sequence[str], num_keypo
         the checkpoint's metadata.
     """
     loaded = load_checkpoint(path, objects=list(objects), num_classes=len(objects), num_keypoints=num_keypoints)
-    theirs, ours = bool(loaded.meta.model_config.get("amodal", False)), bool(getattr(model.config, "amodal", False))
+    mc = loaded.meta.model_config
+    theirs = bool(mc.get("amodal", False)) and not bool(mc.get("amodal_branch", False))  # amodal rows in its head
+    ours = bool(getattr(model.config, "head_amodal", False))
     if theirs and not ours:  # its amodal rows would land on the vertex rows
-        raise PvbenchError(f"{loaded.path}: its network predicts amodal masks and this one does not; "
-                           "train this one with --amodal too")
+        raise PvbenchError(f"{loaded.path}: its network predicts amodal masks by rows of its head and this one "
+                           "does not; train this one with --amodal (and no --amodal-branch) too")
     own = model.state_dict()
     body = {k: v for k, v in loaded.model_state.items() if not k.startswith("head.")}
     own_body = {k for k in own if not k.startswith("head.")}
+    if not any(k.startswith(BRANCH_PREFIX) for k in body):  # a network without the branch: ours starts fresh
+        own_body = {k for k in own_body if not k.startswith(BRANCH_PREFIX)}
     missing = sorted(own_body - set(body))
     wrong = sorted(k for k in own_body & set(body) if own[k].shape != body[k].shape)
     if missing or wrong:

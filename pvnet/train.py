@@ -119,7 +119,8 @@ class TrainOptions:
         device: ``"auto"`` (CUDA when present), ``"cpu"``, ``"cuda"``, ``"cuda:1"`` ...
         deterministic: deterministic algorithms (bit-identical on CPU).
         seed: seed of weights, data order and augmentation.
-        strategy: ``"full"``, ``"vc-head"`` or ``"frozen-encoder"`` (:mod:`pvbench.pvnet.strategies`).
+        strategy: ``"full"``, ``"vc-head"``, ``"frozen-encoder"`` or ``"amodal-branch"``
+            (:mod:`pvbench.pvnet.strategies`).
         init_from: a checkpoint whose weights start this run.
         backbone_weights: a torchvision-layout ResNet-18 state dict for the encoder.
         num_keypoints: K including the centre.
@@ -348,6 +349,9 @@ def _checked_profile(opts: TrainOptions) -> Profile:
     profile = _resolve_profile(opts)
     if opts.strategy == "vc-head" and opts.init_from is None:
         raise PvbenchError("strategy 'vc-head' starts from a trained pvnet checkpoint: pass --init-from CHECKPOINT")
+    if opts.strategy == "amodal-branch" and (opts.init_from is None or not profile.amodal_branch):
+        raise PvbenchError("strategy 'amodal-branch' trains the amodal branch alone on a trained network: pass "
+                           "--init-from CHECKPOINT and --amodal-branch")
     if opts.resume and opts.overwrite:
         raise PvbenchError("--resume and --overwrite exclude each other")
     if not opts.objects:
@@ -430,7 +434,8 @@ def _setup(opts: TrainOptions) -> _Setup:
                      "manifest_hash": manifest_hash(source.root), "images": len(dataset)}
     model_config = {"num_keypoints": opts.num_keypoints, "width": profile.width, "num_classes": len(obj_ids),
                     **{k: list(v) if isinstance(v, tuple) else v for k, v in profile.model_options},
-                    **({"amodal": True} if profile.amodal else {})}
+                    **({"amodal": True} if profile.amodal else {}),
+                    **({"amodal_branch": True} if profile.amodal_branch else {})}
     loss_options = _loss_options(opts.variant, spec)
     loss_weights = loss_weights_for(profile, opts.num_keypoints)
     init_info, backbone = _weight_files(opts)

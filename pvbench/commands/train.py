@@ -84,6 +84,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--amodal", action=argparse.BooleanOptionalAction, default=None,
                    help="also predict each object's amodal mask (hidden parts included), which the rotation search "
                         "then compares its candidates with (off in every profile)")
+    g.add_argument("--amodal-branch", action=argparse.BooleanOptionalAction, default=None,
+                   help="predict the amodal mask (--amodal, implied) by a branch of its own on the decoder's "
+                        "stride-4 features, which its loss does not train: the rest of the network learns as "
+                        "without it (off in every profile)")
     g.add_argument("--ema", type=float, metavar="DECAY", help="use an exponential moving average of the weights (0: off)")
     g.add_argument("--lr-schedule", choices=("step", "cosine", "constant"))
     g.add_argument("--amp", choices=("none", "bf16", "auto"),
@@ -93,10 +97,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--no-augment", action="store_true", help="no augmentation (centred crops)")
     g.add_argument("--num-keypoints", type=int, default=9, help="keypoints incl. the centre (9)")
     s = parser.add_argument_group("initialisation")
-    s.add_argument("--strategy", default="full", choices=("full", "vc-head", "frozen-encoder"),
+    s.add_argument("--strategy", default="full", choices=("full", "vc-head", "frozen-encoder", "amodal-branch"),
                    help="full: train every layer; vc-head: the spherical-robot paper's PVNet-VC training "
                         "(freeze all but the last layer, Adam 5e-3), needs --init-from; frozen-encoder: keep "
-                        "the (pretrained) encoder fixed and train the rest, each step about 1.8x cheaper")
+                        "the (pretrained) encoder fixed and train the rest, each step about 1.8x cheaper; "
+                        "amodal-branch: train the amodal branch alone on a trained network (--init-from, "
+                        "--amodal-branch), every other weight kept as it is")
     s.add_argument("--init-from", type=Path, help="start from this checkpoint's weights (e.g. a trained pvnet)")
     s.add_argument("--encoder", metavar="NAME|FILE",
                    help="start the encoder from this pretrained encoder: 'geometry' (packaged, `pvbench pretrain`), "
@@ -188,12 +194,15 @@ def run(args: argparse.Namespace) -> int:
     objects = tuple(o.strip() for o in args.objects.split(",") if o.strip())
     if not objects:
         raise PvbenchError("--objects: give at least one object name, e.g. --objects duck")
+    if args.amodal_branch and args.amodal is False:
+        raise PvbenchError("--amodal-branch predicts the amodal mask: it excludes --no-amodal")
     overrides = {
         "epochs": args.epochs, "steps": args.steps, "batch_size": args.batch_size, "lr": args.lr,
         "width": args.width, "input_scale": args.input_scale, "crop": args.crop,
         "lr_schedule": args.lr_schedule, "amp": args.amp,
         "object_crop": args.object_crop, "object_fraction": args.object_fraction, "ema_decay": args.ema, "vector_beta": args.vector_beta,
-        "proxy_weight": args.proxy_weight, "amodal": args.amodal, "crop_scale_range": _crop_jitter(args.crop_jitter),
+        "proxy_weight": args.proxy_weight, "amodal": True if args.amodal_branch else args.amodal,
+        "amodal_branch": args.amodal_branch, "crop_scale_range": _crop_jitter(args.crop_jitter),
         "encoder": None if args.encoder is None else ("" if args.encoder == "none" else args.encoder),
     }
     if args.object_crop and args.crop is None:

@@ -4,6 +4,7 @@ search scoring against it."""
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
 from pathlib import Path
 
@@ -129,7 +130,7 @@ def test_training_with_amodal_records_it_and_the_last_layer_carries_it_over(data
     vc_model, _ = load_model(vc / CHECKPOINT_FILE)
     assert vc_model.split_names == ["seg", "amodal", "vertex", "conf"]
     assert vc_model.head.weight.shape[0] == head.shape[0] + 9
-    with pytest.raises(PvbenchError, match="predicts amodal masks and this one does not"):
+    with pytest.raises(PvbenchError, match="predicts amodal masks by rows of its head and this one does not"):
         train(_opts(data, tmp_path / "vc-plain", variant="pvnet-vc", strategy="vc-head", init_from=out / CHECKPOINT_FILE))
     # the predictor fits and scores the amodal mask by default, the visible one on request
     crops = tmp_path / "crops"
@@ -261,3 +262,69 @@ def test_a_plain_network_starts_an_amodal_one_whose_amodal_mask_starts_as_the_vi
     train(_opts(data, out, strategy="vc-head", init_from=plain_dir / CHECKPOINT_FILE, variant="pvnet-vc",
                 overrides={"amodal": True}))
     assert load_model(out / CHECKPOINT_FILE)[0].split_names == ["seg", "amodal", "vertex", "conf"]
+
+
+def test_the_amodal_branch_is_trained_by_the_amodal_loss_alone() -> None:
+    torch.manual_seed(3)
+    plain = create_model("pvnet", width=0.25, num_keypoints=9)
+    torch.manual_seed(3)
+    net = create_model("pvnet", width=0.25, num_keypoints=9, amodal=True, amodal_branch=True)
+    # the head keeps the plain layout; the branch's output comes second, as the head's amodal rows would
+    assert net.split_names == ["seg", "vertex"] and net.output_names == ("seg", "amodal", "vertex")
+    # every layer but the branch starts as the plain network's (the branch draws from a generator of its own)
+    own = net.state_dict()
+    assert all(torch.equal(v, own[k]) for k, v in plain.state_dict().items())
+    assert any(k.startswith("amodal_branch.") for k in own)
+    out = net(torch.rand(2, 3, 32, 48))
+    assert list(out) == ["seg", "amodal", "vertex"] and tuple(out["amodal"].shape) == (2, 1, 32, 48)
+    # its loss reaches the branch only; the pose losses never reach it
+    out["amodal"].sum().backward()
+    for name, p in net.named_parameters():
+        has = p.grad is not None and bool(p.grad.abs().sum() > 0)
+        assert has == name.startswith("amodal_branch."), name
+    net.zero_grad(set_to_none=True)
+    out = net(torch.rand(2, 3, 32, 48))
+    (out["seg"].sum() + out["vertex"].sum()).backward()
+    assert all(p.grad is None for n, p in net.named_parameters() if n.startswith("amodal_branch."))
+    with pytest.raises(PvbenchError, match="'amodal_branch' predicts the amodal mask: it needs 'amodal'"):
+        create_model("pvnet", width=0.25, amodal_branch=True)
+
+
+def test_a_branch_trained_on_a_finished_network_changes_nothing_else(data: Path, tmp_path: Path) -> None:
+    plain_dir = tmp_path / "plain"
+    train(_opts(data, plain_dir))
+    before = torch.load(plain_dir / CHECKPOINT_FILE, weights_only=True)["model"]
+    out = tmp_path / "branch"
+    train(_opts(data, out, strategy="amodal-branch", init_from=plain_dir / CHECKPOINT_FILE,
+                overrides={"amodal": True, "amodal_branch": True}))
+    model, _ = load_model(out / CHECKPOINT_FILE)
+    after = model.state_dict()
+    assert all(torch.equal(v, after[k]) for k, v in before.items())  # weights and BN statistics alike
+    start = create_model("pvnet", **{**dataclasses.asdict(model.config)}).state_dict()
+    assert any(not torch.equal(start[k], after[k]) for k in after if k.startswith("amodal_branch."))
+    meta = json.loads((out / MODEL_JSON).read_text())
+    assert meta["model_config"]["amodal_branch"] is True
+    log = [json.loads(line) for line in (out / LOG_FILE).read_text().splitlines()]
+    assert all(np.isfinite(r["amodal"]) for r in log)
+    # a pvnet-vc from it keeps the branch, and the strategy needs a branch and a checkpoint
+    vc = tmp_path / "vc"
+    train(_opts(data, vc, variant="pvnet-vc", strategy="vc-head", init_from=out / CHECKPOINT_FILE,
+                overrides={"amodal": True, "amodal_branch": True}))
+    vc_state = load_model(vc / CHECKPOINT_FILE)[0].state_dict()
+    assert all(torch.equal(vc_state[k], after[k]) for k in after if k.startswith("amodal_branch."))
+    # ONNX carries the branch's output too, in the network's order
+    if importlib.util.find_spec("onnxruntime") is not None:
+        from pvbench.pvnet.export import export_onnx
+
+        meta = export_onnx(out, tmp_path / "branch.onnx")
+        assert list(meta["outputs"]) == ["seg", "amodal", "vertex"]
+        onnx = Predictor(tmp_path / "branch.onnx", runtime="onnx", threads=1).model
+        x = torch.rand(1, 3, 32, 32, generator=torch.Generator().manual_seed(1))
+        with torch.no_grad():
+            a = model.eval()(x)
+        b = onnx(x)
+        assert all((a[n] - b[n]).abs().max().item() < 1e-4 for n in a)
+    with pytest.raises(PvbenchError, match="strategy 'amodal-branch' trains the amodal branch alone"):
+        train(_opts(data, tmp_path / "x", strategy="amodal-branch", init_from=plain_dir / CHECKPOINT_FILE))
+    with pytest.raises(PvbenchError, match="strategy 'amodal-branch' trains the amodal branch alone"):
+        train(_opts(data, tmp_path / "y", strategy="amodal-branch", overrides={"amodal": True, "amodal_branch": True}))
