@@ -9,6 +9,10 @@
 #   MODE=head OBJ=cat SEEDS=0 bash scripts/experiments/amodal_study.sh
 #       # the amodal rows learnt as a last-layer fine-tuning of the benchmark's finished pvnet (the
 #       # strategy pvnet-vc is trained with, HEAD_STEPS steps), and that pvnet probed on the same sets
+#   MODE=branch SEEDS=0,1,2 bash scripts/experiments/amodal_study.sh
+#       # an amodal branch (--amodal-branch) trained alone on the benchmark's finished pvnet (strategy
+#       # amodal-branch, BRANCH_STEPS steps): every other weight is that pvnet's, so its visible choice is
+#       # the plain recipe's poses and the amodal choice is the only change
 #
 # The plain models it is compared with are the benchmark's (scripts/benchmark_cpu.sh, the same training
 # set and protocols under the same workspace).
@@ -24,7 +28,8 @@ COUNT=${COUNT:-60}
 OBJ=${OBJ:-duck}
 MODE=${MODE:-full}
 HEAD_STEPS=${HEAD_STEPS:-1500}
-case "$MODE" in full|head) ;; *) echo "MODE: '$MODE'; expected full or head" >&2; exit 2;; esac
+BRANCH_STEPS=${BRANCH_STEPS:-1500}
+case "$MODE" in full|head|branch) ;; *) echo "MODE: '$MODE'; expected full, head or branch" >&2; exit 2;; esac
 start=$(date +%s)
 log() { echo "== $(date -u +%T) ($(( ($(date +%s) - start) / 60 )) min) $*"; }
 
@@ -58,6 +63,15 @@ for seed in ${SEEDS//,/ }; do
     log "seed $seed: pvnet --amodal, $STEPS steps"
     "$PV" train --variant pvnet --objects "$OBJ" --data "$data" --seed "$seed" --profile cpu --amodal \
       --steps "$STEPS" --out "$model" --no-progress "${again[@]}"
+  elif [ "$MODE" = branch ]; then
+    name="branch-$OBJ-seed$seed"
+    plain="$PVBENCH_WORKSPACE/models/pvnet-$OBJ-cpu$sfx"
+    [ -f "$plain/checkpoint.pt" ] || { echo "$plain: no trained pvnet (run scripts/benchmark_cpu.sh first)" >&2; exit 2; }
+    model="$OUT/models/pvnet-amodal-branch-$OBJ-cpu-seed$seed"
+    [ -f "$model/checkpoint.pt" ] && again=(--resume)
+    log "seed $seed: an amodal branch trained alone on $plain, $BRANCH_STEPS steps"
+    "$PV" train --variant pvnet --objects "$OBJ" --data "$data" --seed "$seed" --profile cpu --amodal-branch \
+      --strategy amodal-branch --init-from "$plain" --steps "$BRANCH_STEPS" --out "$model" --no-progress "${again[@]}"
   else
     name="head-$OBJ-seed$seed"
     plain="$PVBENCH_WORKSPACE/models/pvnet-$OBJ-cpu$sfx"
