@@ -63,25 +63,23 @@ for seed in ${SEEDS//,/ }; do
     log "seed $seed: pvnet --amodal, $STEPS steps"
     "$PV" train --variant pvnet --objects "$OBJ" --data "$data" --seed "$seed" --profile cpu --amodal \
       --steps "$STEPS" --out "$model" --no-progress "${again[@]}"
-  elif [ "$MODE" = branch ]; then
-    name="branch-$OBJ-seed$seed"
+  else  # head or branch: a fine-tuning of the benchmark's finished pvnet
     plain="$PVBENCH_WORKSPACE/models/pvnet-$OBJ-cpu$sfx"
     [ -f "$plain/checkpoint.pt" ] || { echo "$plain: no trained pvnet (run scripts/benchmark_cpu.sh first)" >&2; exit 2; }
-    model="$OUT/models/pvnet-amodal-branch-$OBJ-cpu-seed$seed"
+    name="$MODE-$OBJ-seed$seed"
+    model="$OUT/models/pvnet-amodal-$MODE-$OBJ-cpu-seed$seed"
     [ -f "$model/checkpoint.pt" ] && again=(--resume)
-    log "seed $seed: an amodal branch trained alone on $plain, $BRANCH_STEPS steps"
-    "$PV" train --variant pvnet --objects "$OBJ" --data "$data" --seed "$seed" --profile cpu --amodal-branch \
-      --strategy amodal-branch --init-from "$plain" --steps "$BRANCH_STEPS" --out "$model" --no-progress "${again[@]}"
-  else
-    name="head-$OBJ-seed$seed"
-    plain="$PVBENCH_WORKSPACE/models/pvnet-$OBJ-cpu$sfx"
-    [ -f "$plain/checkpoint.pt" ] || { echo "$plain: no trained pvnet (run scripts/benchmark_cpu.sh first)" >&2; exit 2; }
-    model="$OUT/models/pvnet-amodal-head-$OBJ-cpu-seed$seed"
-    [ -f "$model/checkpoint.pt" ] && again=(--resume)
-    log "seed $seed: the amodal rows as a last-layer fine-tuning of $plain, $HEAD_STEPS steps"
-    "$PV" train --variant pvnet --objects "$OBJ" --data "$data" --seed "$seed" --profile cpu --amodal \
-      --strategy vc-head --init-from "$plain" --steps "$HEAD_STEPS" --out "$model" --no-progress "${again[@]}"
-    for set in lmo lmo-val; do probe "$plain" "plain-$OBJ-seed$seed" "$set" visible; done
+    if [ "$MODE" = branch ]; then
+      what="an amodal branch trained alone on $plain"; tune=(--amodal-branch --strategy amodal-branch --steps "$BRANCH_STEPS")
+    else
+      what="the amodal rows as a last-layer fine-tuning of $plain"; tune=(--amodal --strategy vc-head --steps "$HEAD_STEPS")
+    fi
+    log "seed $seed: $what, ${tune[-1]} steps"
+    "$PV" train --variant pvnet --objects "$OBJ" --data "$data" --seed "$seed" --profile cpu "${tune[@]}" \
+      --init-from "$plain" --out "$model" --no-progress "${again[@]}"
+    if [ "$MODE" = head ]; then
+      for set in lmo lmo-val; do probe "$plain" "plain-$OBJ-seed$seed" "$set" visible; done
+    fi
   fi
   for set in lmo lmo-val; do probe "$model" "$name" "$set" visible,amodal; done
 done
