@@ -359,9 +359,7 @@ def _run_protocol(args: argparse.Namespace) -> int:
     if not objects:
         raise PvbenchError("--objects: no object named")
     for obj in objects:
-        protocol.check_object(obj)  # names the protocol's objects
-        if obj not in LINEMOD_IDS:
-            raise PvbenchError(f"--objects: '{obj}' has no LINEMOD id; known: {', '.join(LINEMOD_IDS)}")
+        protocol.check_object(obj)  # names the protocol's objects (LINEMOD's, each with its id)
     if args.out is not None and len(objects) > 1:
         raise PvbenchError(f"--out {args.out} holds one object's test set; name one object, or leave --out out "
                            f"(each goes to the workspace's protocols/{protocol.name}/OBJECT)")
