@@ -120,6 +120,9 @@ class Engine:
         self.camera = camera
         self.scene = _ordered_light_scene(pyrender, bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.3, 0.3, 0.3])
         self.renderer = pyrender.OffscreenRenderer(camera.width, camera.height)
+        platform = self.renderer._platform
+        if hasattr(platform, "_egl_display"):  # closing one engine must not end the others' display
+            platform.delete_context = _delete_egl_context.__get__(platform)
         inner = self.renderer._renderer
         inner._pvbench_multisample = False
         inner._pvbench_region = None  # (x0, y0, x1, y1) top-down, end exclusive; None: full frame
@@ -504,6 +507,25 @@ class Engine:
             pass
         if self._shader_dir is not None:
             shutil.rmtree(self._shader_dir, ignore_errors=True)
+
+
+def _delete_egl_context(platform) -> None:
+    """pyrender's EGL ``delete_context`` without its ``eglTerminate``.
+
+    Every EGL context of a process is made on the same device display (each
+    engine's, MuJoCo's), and ``eglTerminate`` ends the display for all of
+    them: after one engine's ``close()`` the next pass of another fails with
+    ``EGL_BAD_DISPLAY``. So only this engine's context is destroyed; the
+    display lives until the process exits, as MuJoCo keeps its own.
+    """
+    from OpenGL import EGL
+
+    if platform._egl_display is not None and platform._egl_context is not None:
+        if EGL.eglGetCurrentContext() == platform._egl_context:
+            EGL.eglMakeCurrent(platform._egl_display, EGL.EGL_NO_SURFACE, EGL.EGL_NO_SURFACE, EGL.EGL_NO_CONTEXT)
+        EGL.eglDestroyContext(platform._egl_display, platform._egl_context)
+    platform._egl_context = None
+    platform._egl_display = None
 
 
 def _ordered_light_scene(pyrender, **kwargs):

@@ -90,8 +90,9 @@ class MjEngine:
         """Make the context current; rebuild it if the EGL display was terminated under it.
 
         pyrender's ``delete()`` calls ``eglTerminate`` on the device display, which
-        MuJoCo's contexts share in the same process (an object scene closed after a
-        robot scene was made, as the in-process render path does).
+        MuJoCo's contexts share in the same process. pvbench's own engines leave
+        the display alone (:func:`pvbench.render.engine._delete_egl_context`); a
+        pyrender renderer of another library in the process may not.
         """
         try:
             self._gl.make_current()
