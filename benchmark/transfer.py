@@ -94,7 +94,7 @@ def markdown(rows: list[dict], baseline: str = "plain", method: str = "pvnet") -
         ratios = " / ".join(f"{row['ratios'][p]:.2f}" if p in row["ratios"] and np.isfinite(row["ratios"][p])
                             else "-" for p in ROBOT if p in row["cells"])
         d = row["lm_vs_base"]
-        vs = "-" if d is None else f"{d[0]:+.1f} (p {d[1]:.2f}, {d[2]} targets)"
+        vs = "-" if d is None else f"{d[0]:+.1f} (p {d[1]:.2g}, {d[2]} targets)"
         goal = "-" if row["goal"] is None else ("met" if row["goal"] else "not met")
         lines.append("| " + " | ".join([row["arm"], *(row["cells"][p].text() for p in protocols), ratios or "-", vs,
                                          goal]) + " |")
