@@ -13,7 +13,13 @@ rate is no lower than the baseline's.
     python -m pvbench.benchmark.transfer ROOT plain randomised no-shadows ...   # Markdown to stdout
     python -m pvbench.benchmark.transfer ROOT ARMS... --csv FILE                # and the cells as CSV
 
-``ROOT/ARM/results/results.csv`` is each arm's ``pvbench evaluate`` output.
+``ROOT/ARM/results/results.csv`` is each arm's ``pvbench evaluate`` output. An arm given as
+``NAME=FILE`` reads FILE instead (a results CSV, plain or gzipped, for example the compact rows the
+script keeps with ``KEEP=DIR``, or a benchmark part's file), so arms scored in other workspaces or on
+other days table together:
+
+    python -m pvbench.benchmark.transfer ROOT plain=docs/runs/cpu/duck-seed0.csv.gz \
+        randomised=docs/runs/transfer/randomised-duck-seed0.csv.gz --method pvnet:search
 """
 
 from __future__ import annotations
@@ -35,13 +41,19 @@ WITHIN = 0.8
 
 
 def load_arms(root: Path, arms: list[str]) -> dict[str, pd.DataFrame]:
-    """Each arm's results (``root/arm/results/results.csv``); a missing file is an error naming it."""
+    """Each arm's results: ``root/arm/results/results.csv``, or FILE for an arm given as ``NAME=FILE``;
+    a missing file, an empty name or a name given twice is an error naming it."""
     out = {}
     for arm in arms:
-        path = Path(root) / arm / "results" / "results.csv"
+        name, sep, file = arm.partition("=")
+        if sep and (not name or not file):
+            raise PvbenchError(f"arm '{arm}': expected NAME or NAME=FILE")
+        if name in out:
+            raise PvbenchError(f"arm '{name}' is given twice")
+        path = Path(file) if sep else Path(root) / name / "results" / "results.csv"
         if not path.is_file():
-            raise PvbenchError(f"{path}: no results for arm '{arm}' (run scripts/transfer_study.sh for it first)")
-        out[arm] = pd.read_csv(path)
+            raise PvbenchError(f"{path}: no results for arm '{name}' (run scripts/transfer_study.sh for it first)")
+        out[name] = pd.read_csv(path, low_memory=False)
     return out
 
 
@@ -119,7 +131,7 @@ def to_csv(rows: list[dict], path: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m pvbench.benchmark.transfer", description=__doc__.split("\n\n")[0])
     p.add_argument("root", type=Path, help="the study's folder (scripts/transfer_study.sh's ROOT)")
-    p.add_argument("arms", nargs="+", help="arm names, sub-folders of ROOT")
+    p.add_argument("arms", nargs="+", help="arm names, sub-folders of ROOT, or NAME=FILE (that arm's results CSV)")
     p.add_argument("--method", default="pvnet",
                    help="the results' method whose poses are scored (pvnet: PnP's, the default; pvnet:search: "
                         "the rotation search's)")

@@ -20,7 +20,12 @@
 #   bash scripts/transfer_study.sh                                   # every arm, the `cpu` recipe's steps
 #   ARMS=plain,randomised STEPS=1200 bash scripts/transfer_study.sh  # two arms, a short budget
 #   DATA_PLAIN=workspace/cpu-benchmark/datasets/duck-train ARMS=plain,no-backdrop STEPS=1200 bash scripts/transfer_study.sh
+#   DATA_PLAIN=workspace/cpu-benchmark/datasets/duck-train ARMS=no-distractors KEEP=docs/runs/transfer bash scripts/transfer_study.sh
 #   PROFILE=tiny COUNT=16 TEST_COUNT=2 STEPS=20 ARMS=plain,no-effects ROOT=/tmp/t bash scripts/transfer_study.sh   # smoke run
+#
+# KEEP=DIR also keeps each scored arm's per-target rows, compact (numbers to 4 digits, no poses), in
+# DIR/ARM-OBJECT.csv.gz (docs/runs/transfer for the real run, committed), so that arms scored in other
+# workspaces table together: python -m pvbench.benchmark.transfer ROOT plain=FILE randomised=FILE ...
 #
 # Resumable: a complete training set is kept, a finished model skipped, an interrupted one resumed, an
 # interrupted evaluation continues with the units it finished (evaluate --resume), and
@@ -80,12 +85,18 @@ for arm in ${ARMS//,/ }; do
     --out "$out" --no-progress "${again[@]}"
   if [ -f "$ws/results/results.csv" ]; then
     echo "== $(date -u +%T) $arm: already scored ($ws/results)"
-    continue
+  else
+    echo "== $(date -u +%T) $arm: evaluate on every protocol"
+    PVBENCH_WORKSPACE=$ws "$PV" evaluate --objects "$OBJECT" --models "pvnet-$OBJECT-$PROFILE" --count "$TEST_COUNT" \
+      --no-oracle --workers 2 --refine "$REFINE" --resume
+    PVBENCH_WORKSPACE=$ws "$PV" tables --quiet
   fi
-  echo "== $(date -u +%T) $arm: evaluate on every protocol"
-  PVBENCH_WORKSPACE=$ws "$PV" evaluate --objects "$OBJECT" --models "pvnet-$OBJECT-$PROFILE" --count "$TEST_COUNT" \
-    --no-oracle --workers 2 --refine "$REFINE" --resume
-  PVBENCH_WORKSPACE=$ws "$PV" tables --quiet
+  if [ -n "${KEEP:-}" ]; then
+    mkdir -p "$KEEP"
+    "$PY" -c 'import sys; from pvbench.benchmark.results import read_results, write_results
+write_results(sys.argv[2], read_results(sys.argv[1]), compact=True)' "$ws/results/results.csv" "$KEEP/$arm-$OBJECT.csv.gz"
+    echo "== $(date -u +%T) $arm: its rows -> $KEEP/$arm-$OBJECT.csv.gz"
+  fi
 done
 echo "== $(date -u +%T) the table: $ROOT/transfer.md, $ROOT/transfer.csv"
 # shellcheck disable=SC2086

@@ -68,6 +68,23 @@ def test_missing_results_and_method_are_clear_errors(tmp_path, capsys):
     assert "nothing" in capsys.readouterr().err
 
 
+def test_an_arm_can_be_read_from_a_kept_file(tmp_path, capsys):
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    _arm(12, 11).to_csv(kept / "good-duck.csv.gz", index=False)  # compressed, as the script keeps them
+    (tmp_path / "plain" / "results").mkdir(parents=True)
+    _arm(10, 2).to_csv(tmp_path / "plain" / "results" / "results.csv", index=False)
+    assert transfer.main([str(tmp_path), "plain", f"good={kept / 'good-duck.csv.gz'}"]) == 0
+    out = capsys.readouterr().out
+    assert "| good | 60.0 [" in out and "| met |" in out
+    with pytest.raises(PvbenchError, match="no results for arm 'gone'"):
+        transfer.load_arms(tmp_path, [f"gone={kept / 'gone.csv.gz'}"])
+    with pytest.raises(PvbenchError, match="expected NAME or NAME=FILE"):
+        transfer.load_arms(tmp_path, ["=x.csv"])
+    with pytest.raises(PvbenchError, match="'plain' is given twice"):
+        transfer.load_arms(tmp_path, ["plain", f"plain={kept / 'good-duck.csv.gz'}"])
+
+
 def test_the_study_script_refuses_an_unknown_arm_before_any_work(tmp_path):
     env = dict(os.environ, ARMS="plain,no-glitter", ROOT=str(tmp_path / "t"))
     proc = subprocess.run(["bash", str(ROOT / "scripts" / "transfer_study.sh")], capture_output=True, text=True,
