@@ -19,7 +19,7 @@ script keeps with ``KEEP=DIR``, or a benchmark part's file), so arms scored in o
 other days table together:
 
     python -m pvbench.benchmark.transfer ROOT plain=docs/runs/cpu/duck-seed0.csv.gz \
-        randomised=docs/runs/transfer/randomised-duck-seed0.csv.gz --method pvnet:search
+        randomised=docs/runs/transfer/randomised-duck.csv.gz --method pvnet:search
 """
 
 from __future__ import annotations
@@ -38,6 +38,8 @@ ROBOT = ("robot-land", "robot-surface", "robot-underwater")
 ORDER = ("lm", "lmo", "occ-mixed", *ROBOT)
 #: a robot protocol meets the goal at this share of the arm's own `lm` rate
 WITHIN = 0.8
+#: the results' columns the table reads
+NEEDED = ("method", "protocol", "scene_id", "im_id", "gt_id", "proj_pass")
 
 
 def load_arms(root: Path, arms: list[str]) -> dict[str, pd.DataFrame]:
@@ -53,7 +55,12 @@ def load_arms(root: Path, arms: list[str]) -> dict[str, pd.DataFrame]:
         path = Path(file) if sep else Path(root) / name / "results" / "results.csv"
         if not path.is_file():
             raise PvbenchError(f"{path}: no results for arm '{name}' (run scripts/transfer_study.sh for it first)")
-        out[name] = pd.read_csv(path, low_memory=False)
+        df = pd.read_csv(path, low_memory=False)
+        missing = [c for c in NEEDED if c not in df.columns]
+        if missing:
+            raise PvbenchError(f"{path}: arm '{name}' lacks the columns {', '.join(missing)} "
+                               f"(expected `pvbench evaluate`'s results)")
+        out[name] = df
     return out
 
 

@@ -81,6 +81,9 @@ def test_an_arm_can_be_read_from_a_kept_file(tmp_path, capsys):
         transfer.load_arms(tmp_path, [f"gone={kept / 'gone.csv.gz'}"])
     with pytest.raises(PvbenchError, match="expected NAME or NAME=FILE"):
         transfer.load_arms(tmp_path, ["=x.csv"])
+    pd.DataFrame({"x": [1]}).to_csv(kept / "other.csv", index=False)
+    with pytest.raises(PvbenchError, match="other.csv: arm 'odd' lacks the columns method, protocol"):
+        transfer.load_arms(tmp_path, [f"odd={kept / 'other.csv'}"])
     with pytest.raises(PvbenchError, match="'plain' is given twice"):
         transfer.load_arms(tmp_path, ["plain", f"plain={kept / 'good-duck.csv.gz'}"])
 
