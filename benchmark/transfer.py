@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from pvbench.benchmark.results import read_results
 from pvbench.benchmark.tables import _seed, bootstrap_mean, mcnemar
 from pvbench.errors import PvbenchError
 
@@ -38,13 +39,12 @@ ROBOT = ("robot-land", "robot-surface", "robot-underwater")
 ORDER = ("lm", "lmo", "occ-mixed", *ROBOT)
 #: a robot protocol meets the goal at this share of the arm's own `lm` rate
 WITHIN = 0.8
-#: the results' columns the table reads
-NEEDED = ("method", "protocol", "scene_id", "im_id", "gt_id", "proj_pass")
 
 
 def load_arms(root: Path, arms: list[str]) -> dict[str, pd.DataFrame]:
     """Each arm's results: ``root/arm/results/results.csv``, or FILE for an arm given as ``NAME=FILE``;
-    a missing file, an empty name or a name given twice is an error naming it."""
+    a missing file, one that is not `pvbench evaluate`'s results (columns, format), an empty name or a
+    name given twice is an error naming it."""
     out = {}
     for arm in arms:
         name, sep, file = arm.partition("=")
@@ -55,11 +55,10 @@ def load_arms(root: Path, arms: list[str]) -> dict[str, pd.DataFrame]:
         path = Path(file) if sep else Path(root) / name / "results" / "results.csv"
         if not path.is_file():
             raise PvbenchError(f"{path}: no results for arm '{name}' (run scripts/transfer_study.sh for it first)")
-        df = pd.read_csv(path, low_memory=False)
-        missing = [c for c in NEEDED if c not in df.columns]
-        if missing:
-            raise PvbenchError(f"{path}: arm '{name}' lacks the columns {', '.join(missing)} "
-                               f"(expected `pvbench evaluate`'s results)")
+        try:
+            df = read_results(path)
+        except PvbenchError as exc:
+            raise PvbenchError(f"arm '{name}': {exc}") from None
         out[name] = df
     return out
 

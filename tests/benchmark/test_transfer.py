@@ -13,15 +13,19 @@ import pytest
 from pvbench.benchmark import transfer
 from pvbench.errors import PvbenchError
 
+from helpers import fake_results
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def _frame(rates: dict[str, list[int]]) -> pd.DataFrame:
+    """Full results rows (the columns and format `pvbench evaluate` writes), one per target."""
+    template = fake_results().query("variant == 'pvnet'").iloc[0]
     rows = []
     for protocol, passes in rates.items():
         for i, ok in enumerate(passes):
-            rows.append({"method": "pvnet", "protocol": protocol, "scene_id": 0, "im_id": i, "gt_id": 0,
-                         "proj_pass": bool(ok)})
+            rows.append({**template.to_dict(), "method": "pvnet", "protocol": protocol, "scene_id": 0, "im_id": i,
+                         "gt_id": 0, "proj_pass": bool(ok)})
     return pd.DataFrame(rows)
 
 
@@ -82,8 +86,12 @@ def test_an_arm_can_be_read_from_a_kept_file(tmp_path, capsys):
     with pytest.raises(PvbenchError, match="expected NAME or NAME=FILE"):
         transfer.load_arms(tmp_path, ["=x.csv"])
     pd.DataFrame({"x": [1]}).to_csv(kept / "other.csv", index=False)
-    with pytest.raises(PvbenchError, match="other.csv: arm 'odd' lacks the columns method, protocol"):
+    with pytest.raises(PvbenchError, match="arm 'odd': .*other.csv: missing columns results_format"):
         transfer.load_arms(tmp_path, [f"odd={kept / 'other.csv'}"])
+    future = _arm(5, 5).assign(results_format=99)
+    future.to_csv(kept / "future.csv", index=False)
+    with pytest.raises(PvbenchError, match=r"arm 'new': .*future.csv: results format \[99\]"):
+        transfer.load_arms(tmp_path, [f"new={kept / 'future.csv'}"])
     with pytest.raises(PvbenchError, match="'plain' is given twice"):
         transfer.load_arms(tmp_path, ["plain", f"plain={kept / 'good-duck.csv.gz'}"])
 
