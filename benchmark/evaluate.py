@@ -30,6 +30,7 @@ from pvbench.dataset.atomic import atomic_write_bytes
 from pvbench.dataset.reader import BopDataset
 from pvbench.draw import BLUE, GREEN, draw_box
 from pvbench.progress import Progress
+from pvbench.pvnet.crops import projected_diameter
 from pvbench.workspace import overlays_dir
 
 MAX_MODEL_POINTS = 2000
@@ -180,6 +181,20 @@ def _quality(ds: BopDataset, sample, lab, gt_id: int, est: _Estimate, pts: np.nd
     return {**s, "kp_err_px": kp_err, "mask_iou": metrics.mask_iou(est.mask, sample.masks_visib[gt_id])}
 
 
+def _first_crop(p, ds: BopDataset, lab, gt_id: int, n_keypoints: int) -> dict:
+    """``first_crop_off`` and ``first_crop_scale`` of a network's prediction ``p`` (NaN without a first crop: the
+    oracle, a whole-image model, or nothing found): where the first stage placed its crop against the target."""
+    crops = getattr(p, "crops", ()) if p is not None else ()
+    if not crops:
+        return {"first_crop_off": np.nan, "first_crop_scale": np.nan}
+    centre, extent = crops[0]
+    t = lab.targets[gt_id]
+    true_centre = ds.keypoints_2d(lab, gt_id, n_keypoints)[0]
+    true_extent = projected_diameter(lab.camera.K, ds.models.info(t.obj_id).diameter, float(t.T_m2c[2, 3]))
+    return {"first_crop_off": float(np.linalg.norm(np.asarray(centre, np.float64) - true_centre) / true_extent),
+            "first_crop_scale": float(extent / true_extent)}
+
+
 def _labels(predictor, pixel_filter: str | None, stage: str = "none") -> dict:
     """``filter``, ``method``, ``train_seed`` and ``model_notes`` of a row (``predictor`` None: the oracle)."""
     if predictor is None:
@@ -247,6 +262,7 @@ def _image_rows(run: _Run, sample, lab, variant: str, model_name: str, predictor
             "t_est_m": format_vector(est.t if _has_pose(est) else None),
             **_labels(predictor, fname, stage),
             "refinement": _refinement_note(preds.get(obj_id) if predictor is not None else None, stage),
+            **_first_crop(preds.get(obj_id) if predictor is not None else None, ds, lab, gt_id, len(kp3d) - 1),
         })
         key = (variant, model_name)
         # another filter, or the poses before the refinement: the same network

@@ -35,6 +35,11 @@ to the mask's outline; ``contour: kept PnP (why)`` where the fit was refused;
 or ``joint: kept the contour fit (why)`` / ``joint: kept PnP (why)``; ``search``,
 a pose of the rotation search after the joint fit, or ``search: kept the joint fit (why)``).
 Older rows read with it empty (their poses are PnP's).
+
+Format 6 added :data:`FORMAT_6_COLUMNS`, which say whether a two-stage model's
+first stage found the object: where its first crop was placed (by the
+whole-image pass) against the target's true centre and size. Older rows and
+whole-image models read with them empty.
 """
 
 from __future__ import annotations
@@ -48,9 +53,9 @@ import pandas as pd
 from pvbench.dataset.atomic import atomic_write_bytes, atomic_write_text
 from pvbench.errors import PvbenchError
 
-RESULTS_FORMAT = 5
+RESULTS_FORMAT = 6
 #: The formats :func:`read_results` reads.
-READABLE_FORMATS = (1, 2, 3, 4, 5)
+READABLE_FORMATS = (1, 2, 3, 4, 5, 6)
 
 #: Columns and their meaning.
 COLUMNS: dict[str, str] = {
@@ -100,6 +105,10 @@ COLUMNS: dict[str, str] = {
     "refinement": "the pose refinement after PnP: empty (none); 'contour', or 'contour: kept PnP (why)' where the fit was "
                   "refused; 'joint', or 'joint: kept the contour fit (why)' / 'joint: kept PnP (why)'; 'search', or "
                   "'search: kept the joint fit (why)'",
+    "first_crop_off": "a two-stage model's first crop (placed by the whole-image pass, or by a pose prior): its centre's "
+                      "distance from the target's true centre, in the target's projected diameters (empty for "
+                      "whole-image models and the oracle)",
+    "first_crop_scale": "that crop's projected diameter over the target's true one (1: the training scale)",
 }
 
 #: The columns format 1 lacks.
@@ -110,8 +119,11 @@ FORMAT_3_COLUMNS: tuple[str, ...] = ("pose_accepted", "filter", "method", "train
 FORMAT_4_COLUMNS: tuple[str, ...] = ("depth_err_rel", "addss_true_t_m", "addss_true_r_m")
 #: The columns formats 1 to 4 lack.
 FORMAT_5_COLUMNS: tuple[str, ...] = ("refinement",)
+#: The columns formats 1 to 5 lack.
+FORMAT_6_COLUMNS: tuple[str, ...] = ("first_crop_off", "first_crop_scale")
 #: Every column some older format lacks.
-NEWER_COLUMNS: tuple[str, ...] = FORMAT_2_COLUMNS + FORMAT_3_COLUMNS + FORMAT_4_COLUMNS + FORMAT_5_COLUMNS
+NEWER_COLUMNS: tuple[str, ...] = (FORMAT_2_COLUMNS + FORMAT_3_COLUMNS + FORMAT_4_COLUMNS + FORMAT_5_COLUMNS
+                                   + FORMAT_6_COLUMNS)
 _TEXT_COLUMNS = ("reason", "reference", "R_est", "t_est_m", "filter", "method", "model_notes", "refinement")
 
 
@@ -231,7 +243,8 @@ def read_results(path: str | Path) -> pd.DataFrame:
             f"{path}: results format {formats} (pvbench {versions}) is not one this pvbench "
             f"reads ({', '.join(map(str, READABLE_FORMATS))}); re-run `pvbench evaluate`"
         )
-    for version, added in ((2, FORMAT_2_COLUMNS), (3, FORMAT_3_COLUMNS), (4, FORMAT_4_COLUMNS), (5, FORMAT_5_COLUMNS)):
+    for version, added in ((2, FORMAT_2_COLUMNS), (3, FORMAT_3_COLUMNS), (4, FORMAT_4_COLUMNS), (5, FORMAT_5_COLUMNS),
+                          (6, FORMAT_6_COLUMNS)):
         lacking = [c for c in added if c not in df.columns]
         if lacking and max(formats) >= version:
             raise PvbenchError(f"{path}: results format {max(formats)} without the columns {', '.join(lacking)}")
@@ -242,7 +255,7 @@ def read_results(path: str | Path) -> pd.DataFrame:
     for c in _TEXT_COLUMNS:
         df[c] = df[c].astype(object).where(df[c].notna(), "").astype(str)
     df["time_s"] = pd.to_numeric(df["time_s"], errors="coerce")
-    for c in ("train_seed", *FORMAT_4_COLUMNS):
+    for c in ("train_seed", *FORMAT_4_COLUMNS, *FORMAT_6_COLUMNS):
         df[c] = pd.to_numeric(df[c], errors="coerce")
     unset = old & (df["reference"] == "")
     if unset.any():

@@ -423,17 +423,22 @@ def diagnostics_table(df: pd.DataFrame, protocol: str) -> Table:
     keypoints counts as infinitely far) with 95% bootstrap CIs, and a paired
     Wilcoxon signed-rank test of the keypoint error against ``pvnet`` on the
     same targets. These tell variants apart while pose accuracy is still near
-    zero (short CPU training).
+    zero (short CPU training). For a two-stage model also the share of targets
+    whose first crop (placed by the whole-image pass) landed on them: its
+    centre within :data:`FIRST_CROP_ON_OFF` of the target's projected diameter
+    from the true centre, its size within :data:`FIRST_CROP_ON_SCALE` of the
+    true one ("-" for whole-image models, the oracle and rows older than format 6).
     """
     from scipy.stats import wilcoxon
 
     sub = df[df["protocol"] == protocol]
     methods = _methods(sub)
     header = ["method", "targets", "pose found %", "mean mask IoU", "median keypoint error (px)",
-              "median change vs pvnet (px)", "Wilcoxon p"]
+              "median change vs pvnet (px)", "Wilcoxon p", "first crop on target %"]
     rows, long = [], []
     for m in methods:
         s = sub[sub["method"] == m]
+        on = first_crop_on_target(s)
         iou = s["mask_iou"].fillna(0.0).to_numpy(np.float64)
         kp = s["kp_err_px"].fillna(np.inf).to_numpy(np.float64)
         i_v, i_lo, i_hi = _bootstrap_stat(iou, np.mean, _seed(protocol, "iou", m))
@@ -441,7 +446,7 @@ def diagnostics_table(df: pd.DataFrame, protocol: str) -> Table:
         change, p = "-", "-"
         rec = {"protocol": protocol, "method": m, "targets": len(s), "pose_found": 100 * float(s["pose_found"].mean()),
                "mask_iou": i_v, "mask_iou_lo": i_lo, "mask_iou_hi": i_hi, "kp_median": k_v, "kp_lo": k_lo, "kp_hi": k_hi,
-               "kp_change_vs_pvnet": np.nan, "wilcoxon_p": np.nan}
+               "kp_change_vs_pvnet": np.nan, "wilcoxon_p": np.nan, "first_crop_on": on}
         if "pvnet" in methods and m not in ("pvnet", "oracle"):
             other, base = _paired_with_pvnet(sub, m, "kp_err_px")
             a = other.fillna(np.inf).to_numpy(np.float64)
@@ -454,12 +459,36 @@ def diagnostics_table(df: pd.DataFrame, protocol: str) -> Table:
                 change, p = f"{rec['kp_change_vs_pvnet']:+.1f} (n={len(d)})", f"{rec['wilcoxon_p']:.3g}"
         fmt = lambda v, lo, hi, f: "-" if np.isnan(v) else f"{v:{f}} [{lo:{f}}, {hi:{f}}]"
         rows.append([m, str(len(s)), f"{rec['pose_found']:.0f}", fmt(i_v, i_lo, i_hi, ".2f"),
-                     fmt(k_v, k_lo, k_hi, ".1f"), change, p])
+                     fmt(k_v, k_lo, k_hi, ".1f"), change, p, "-" if np.isnan(on) else f"{on:.0f}"])
         long.append(rec)
     return Table(f"{protocol}-diagnostics", f"{protocol}: masks and keypoints (short of a pose)", header, rows,
                  ["95% bootstrap CIs in brackets; a target without voted keypoints counts as infinitely far (so a median can be inf).",
                   "change vs pvnet: median of the paired differences over targets where both have keypoints (negative: closer); "
-                  "Wilcoxon signed-rank test on those pairs."], long)
+                  "Wilcoxon signed-rank test on those pairs.",
+                  f"first crop on target: a two-stage model's first crop centred within {FIRST_CROP_ON_OFF:g} of the "
+                  f"target's projected diameter of its true centre, at {1 / FIRST_CROP_ON_SCALE:.2f}-{FIRST_CROP_ON_SCALE:.2f}x "
+                  "its true size (a target where the whole-image pass found nothing counts as a miss)."], long)
+
+
+#: a first crop is on its target when its centre is within this share of the target's projected diameter ...
+FIRST_CROP_ON_OFF = 0.25
+#: ... and its size within this factor of the true one
+FIRST_CROP_ON_SCALE = 1.25
+
+
+def first_crop_on_target(rows: pd.DataFrame) -> float:
+    """% of ``rows`` whose first crop landed on the target (NaN where no row is a two-stage model's)."""
+    if "first_crop_off" not in rows.columns:
+        return np.nan
+    off = pd.to_numeric(rows["first_crop_off"], errors="coerce").to_numpy(np.float64)
+    scale = pd.to_numeric(rows["first_crop_scale"], errors="coerce").to_numpy(np.float64)
+    fmt = pd.to_numeric(rows["results_format"], errors="coerce").to_numpy(np.float64)
+    known = fmt >= 6  # a method with no first crop at all (a whole-image model, the oracle) has none finite
+    if not known.any() or not np.isfinite(off[known]).any():
+        return np.nan
+    with np.errstate(invalid="ignore"):
+        on = (off < FIRST_CROP_ON_OFF) & (scale < FIRST_CROP_ON_SCALE) & (scale > 1 / FIRST_CROP_ON_SCALE)
+    return 100 * float(np.mean(on[known]))
 
 
 def errors_table(df: pd.DataFrame, protocol: str) -> Table:

@@ -57,6 +57,9 @@ class Prediction:
         refinement: what the pose refinement did (:meth:`ContourFit.as_dict` or
             :meth:`JointFit.as_dict`, with ``kind``), None without one.
         R_pnp: PnP's rotation (``R`` before a ``joint`` refinement; None without a pose).
+        crops: a two-stage model's crop placements in pass order, each ``(centre (2,), projected
+            diameter)`` in image pixels: the first placed by the whole-image pass (or a prior), each
+            later one by the pass before; empty for a whole-image model or where no crop was placed.
     """
 
     name: str
@@ -73,6 +76,7 @@ class Prediction:
     t_pnp: np.ndarray | None = None
     refinement: dict | None = None
     R_pnp: np.ndarray | None = None
+    crops: tuple = ()
 
     @property
     def has_pose(self) -> bool:
@@ -97,6 +101,7 @@ class Prediction:
             "keypoint_covariances_px2": clean(self.covariances), "timings_ms": self.timings_ms,
             "voting_pixels": None if self.n_pixels_used is None else [int(n) for n in self.n_pixels_used],
             "t_pnp_m": clean(self.t_pnp), "R_pnp": clean(self.R_pnp), "refinement": self.refinement,
+            "crops": [{"centre_px": clean(np.asarray(c, np.float64)), "diameter_px": float(d)} for c, d in self.crops],
         }
 
 
@@ -434,7 +439,7 @@ class Predictor:
         shared["first_pass_voting"] = shared.get("first_pass_voting", 0.0) + 1000 * (tb - ta)
         if not places:
             return dataclasses.replace(first, failed="the first pass found no object pixel")
-        views = [self._crop_view(rgb, c, pl, shared) for pl in places]
+        views = [self._crop_view(rgb, c, pl, shared, first.placements) for pl in places]
         if len(views) == 1:
             return views[0]
         # "verified": the crop whose own pass votes most consistently (its pixels at the training scale)
@@ -456,8 +461,10 @@ class Predictor:
             return None
         return np.array([u, v]), projected_diameter(camera.K, self.diameters[obj_id], float(X[2]))
 
-    def _crop_view(self, rgb: np.ndarray, c: int, place: tuple[np.ndarray, float], shared: dict[str, float]) -> _View:
-        """The network's outputs on the crop of object ``c`` at ``place`` = ``(centre, projected diameter)``."""
+    def _crop_view(self, rgb: np.ndarray, c: int, place: tuple[np.ndarray, float], shared: dict[str, float],
+                   history: tuple = ()) -> _View:
+        """The network's outputs on the crop of object ``c`` at ``place`` = ``(centre, projected diameter)``
+        (``history``: the placements of the crops before it)."""
         tb = time.perf_counter()
         m, s = crop_affine(place[0], place[1], self.crop)
         patch = warp_image(rgb, m, s, self.crop.size, self.meta.input.fill_rgb())
@@ -473,7 +480,8 @@ class Predictor:
         inv = invert_affine(m)
         return _View(_split_object(raw, c, self.meta.num_keypoints, self.meta.num_classes),
                      lambda p, inv=inv: apply_affine(_numpy(p), inv), np.array([1.0 / s, 1.0 / s]), None,
-                     crop_to_image=inv, image_hw=rgb.shape[:2])
+                     crop_to_image=inv, image_hw=rgb.shape[:2],
+                     placements=(*history, (np.asarray(place[0], np.float64).copy(), float(place[1]))))
 
     def _refine_time(self, ms: float) -> dict[str, float]:
         """``{"refine": ms}`` for a refining predictor (its predictions' timings), else nothing."""
@@ -489,7 +497,7 @@ class Predictor:
                 out.append(Prediction(ref.name, ref.id, False, view.failed, None, None, np.full((k, 2), np.nan),
                                       np.full((k, 2, 2), np.nan), np.zeros((camera.height, camera.width), bool),
                                       {**shared, "voting": 0.0, "pnp": 0.0, **self._refine_time(0.0)},
-                                      np.zeros(k, np.int64)))
+                                      np.zeros(k, np.int64), crops=view.placements))
                 continue
             mask, votes, kps, cov, pose, (t_vote, t_pnp) = self._vote_and_solve(view, ref.id, camera, flt)
             if not pose.ok and votes.reason and pose.n_keypoints < self.pnp.min_keypoints:
@@ -525,7 +533,7 @@ class Predictor:
                 ref.name, ref.id, bool(pose.ok), pose.reason if not pose.ok else "", R_fit, t_fit, kps, cov,
                 mask_np, {**shared, "voting": t_vote, "pnp": t_pnp, **self._refine_time(t_refine)},
                 votes.n_pixels_used.cpu().numpy(),
-                pose.t, refinement, pose.R,
+                pose.t, refinement, pose.R, view.placements,
             ))
         return out
 
@@ -541,6 +549,7 @@ class _View:
         failed: why there is no estimate (None when there are outputs to vote on).
         crop_to_image: the 2x3 map of a second-pass crop back to the image (None: whole image).
         image_hw: the image's size.
+        placements: the ``(centre, projected diameter)`` of this crop and of the crops before it, first first.
     """
 
     outputs: dict
@@ -549,6 +558,7 @@ class _View:
     failed: str | None
     crop_to_image: np.ndarray | None = None
     image_hw: tuple[int, int] | None = None
+    placements: tuple = ()
 
 
 def _numpy(points) -> np.ndarray:

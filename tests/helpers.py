@@ -120,5 +120,7 @@ def fake_results(seed: int = 0):
                         "train_seed": None if variant == "oracle" else 0, "model_notes": "",
                         "depth_err_rel": 0.002 if ok else 0.06, "addss_true_t_m": 0.001 if ok else 0.02,
                         "addss_true_r_m": err, "refinement": "",
+                        "first_crop_off": np.nan if variant == "oracle" else (0.05 if ok else 1.5),
+                        "first_crop_scale": np.nan if variant == "oracle" else 1.0,
                     })
     return pd.DataFrame(rows)

@@ -14,6 +14,7 @@ from pvbench.benchmark.results import (
     FORMAT_3_COLUMNS,
     FORMAT_4_COLUMNS,
     FORMAT_5_COLUMNS,
+    FORMAT_6_COLUMNS,
     RESULTS_FORMAT,
     parse_vector,
     protocol_references,
@@ -32,8 +33,8 @@ def test_write_results_without_a_column_is_a_user_facing_error(tmp_path: Path) -
 def test_a_format_1_file_reads_with_the_registered_reference_and_tables_the_same(tmp_path: Path) -> None:
     new = fake_results()
     write_results(tmp_path / "new" / "results.csv", new)
-    old = new.drop(columns=list(FORMAT_2_COLUMNS + FORMAT_3_COLUMNS + FORMAT_4_COLUMNS + FORMAT_5_COLUMNS)).assign(
-        results_format=1)
+    old = new.drop(columns=list(FORMAT_2_COLUMNS + FORMAT_3_COLUMNS + FORMAT_4_COLUMNS + FORMAT_5_COLUMNS
+                                + FORMAT_6_COLUMNS)).assign(results_format=1)
     (tmp_path / "old").mkdir()
     old.to_csv(tmp_path / "old" / "results.csv", index=False)
     df = read_results(tmp_path / "old" / "results.csv")
@@ -47,7 +48,8 @@ def test_a_format_1_file_reads_with_the_registered_reference_and_tables_the_same
         if pa.name == "headline.csv":  # a format-1 file knows no training seeds: 0 there, 1 in the new one
             assert pd.read_csv(pa)["seeds"].max() == 0 and pd.read_csv(pb)["seeds"].max() == 1
             continue
-        if "-errors." in pa.name or pa.name == "index.md":  # nor where a pose's error lies: "-" there
+        # nor where a pose's error lies, nor where the first crop went: "-" there
+        if "-errors." in pa.name or "-diagnostics." in pa.name or pa.name == "index.md":
             assert pa.read_bytes() != pb.read_bytes(), pa
             if pa.suffix == ".md":
                 assert pa.read_text().count("| - |") > pb.read_text().count("| - |"), pa
@@ -83,21 +85,26 @@ def test_protocol_order_is_the_registry_then_by_name() -> None:
 
 def test_a_format_without_its_columns_and_unknown_formats_are_refused(tmp_path: Path) -> None:
     p = tmp_path / "r.csv"
-    assert RESULTS_FORMAT == 5
+    assert RESULTS_FORMAT == 6
     fake_results().drop(columns=["time_s"]).to_csv(p, index=False)
-    with pytest.raises(PvbenchError, match="results format 5 without the columns time_s"):
+    with pytest.raises(PvbenchError, match="results format 6 without the columns time_s"):
         read_results(p)
     fake_results().drop(columns=["pose_accepted"]).to_csv(p, index=False)
-    with pytest.raises(PvbenchError, match="results format 5 without the columns pose_accepted"):
+    with pytest.raises(PvbenchError, match="results format 6 without the columns pose_accepted"):
         read_results(p)
     fake_results().drop(columns=["depth_err_rel"]).to_csv(p, index=False)
-    with pytest.raises(PvbenchError, match="results format 5 without the columns depth_err_rel"):
+    with pytest.raises(PvbenchError, match="results format 6 without the columns depth_err_rel"):
         read_results(p)
     fake_results().drop(columns=["refinement"]).to_csv(p, index=False)
-    with pytest.raises(PvbenchError, match="results format 5 without the columns refinement"):
+    with pytest.raises(PvbenchError, match="results format 6 without the columns refinement"):
         read_results(p)
     fake_results().drop(columns=list(FORMAT_5_COLUMNS)).assign(results_format=4).to_csv(p, index=False)
     assert (read_results(p)["refinement"] == "").all()
+    fake_results().drop(columns=list(FORMAT_6_COLUMNS)).assign(results_format=5).to_csv(p, index=False)
+    assert read_results(p)[list(FORMAT_6_COLUMNS)].isna().all().all()  # older rows: the first crop unknown
+    fake_results().drop(columns=["first_crop_scale"]).to_csv(p, index=False)
+    with pytest.raises(PvbenchError, match="results format 6 without the columns first_crop_scale"):
+        read_results(p)
     fake_results().drop(columns=list(FORMAT_3_COLUMNS + FORMAT_4_COLUMNS + FORMAT_5_COLUMNS)).assign(results_format=2).to_csv(p, index=False)
     assert (read_results(p)["pose_accepted"]).all()
     fake_results().drop(columns=list(FORMAT_4_COLUMNS + FORMAT_5_COLUMNS)).assign(results_format=3).to_csv(p, index=False)

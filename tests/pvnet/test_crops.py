@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 
@@ -227,6 +228,42 @@ def test_two_stage_prediction(crop_model, duck_root) -> None:
     assert p2.mask.shape == (480, 640) or "first pass" in p2.reason
 
 
+def test_the_first_crop_is_recorded_and_scored_against_the_target(crop_model, duck_root, tmp_path) -> None:
+    from pvbench.benchmark.evaluate import evaluate
+    from pvbench.benchmark.results import read_results, write_results
+
+    ds = BopDataset(duck_root, "train")
+    lab, sample = ds.labels[0], ds.load(0, depth=False)
+    gt = next(i for i, t in enumerate(lab.targets) if t.obj_id == DUCK)
+    T = lab.targets[gt].T_m2c
+    two = Predictor(crop_model, device="cpu")
+    # a prior at the true pose places the first crop on the target's true centre, at its true size
+    p = two.predict(sample.rgb, lab.camera, prior={DUCK: T})[0]
+    assert 1 <= len(p.crops) <= two.second_passes  # one placement per crop pass, the first first
+    centre, extent = p.crops[0]
+    assert np.allclose(centre, ds.keypoints_2d(lab, gt, 8)[0], atol=1e-6)
+    assert extent == pytest.approx(projected_diameter(lab.camera.K, ds.models.info(DUCK).diameter, T[2, 3]))
+    assert p.as_dict()["crops"][0]["diameter_px"] == pytest.approx(extent)
+    full = Predictor(crop_model, device="cpu", pipeline="full")
+    assert full.predict(sample.rgb, lab.camera)[0].crops == ()
+    rows = evaluate(ds, DUCK, "lm", [("pvnet", "two", two), ("pvnet", "full", full)], count=2, progress=False)
+    write_results(tmp_path / "r.csv", pd.DataFrame(rows))
+    df = read_results(tmp_path / "r.csv")
+    assert df.loc[df["method"].isin(["oracle", "pvnet:full"]), ["first_crop_off", "first_crop_scale"]].isna().all().all()
+    mine = df[df["method"] == "pvnet"]
+    assert len(mine) == 2
+    for r in mine.itertuples():  # the whole-image pass placed a crop, or found no object pixel
+        lab_r = next(lb for lb in ds.labels if (lb.scene_id, lb.im_id) == (r.scene_id, r.im_id))
+        q = two.predict(ds.load(ds.labels.index(lab_r), depth=False).rgb, lab_r.camera)[0]
+        if q.crops:
+            t = lab_r.targets[r.gt_id]
+            true_extent = projected_diameter(lab_r.camera.K, ds.models.info(DUCK).diameter, t.T_m2c[2, 3])
+            want = np.linalg.norm(q.crops[0][0] - ds.keypoints_2d(lab_r, r.gt_id, 8)[0]) / true_extent
+            assert r.first_crop_off == pytest.approx(want, rel=1e-6) and r.first_crop_scale == pytest.approx(q.crops[0][1] / true_extent, rel=1e-6)
+        else:
+            assert np.isnan(r.first_crop_off) and "first pass" in r.reason
+
+
 def test_first_pass_scale_sets_the_whole_image_input_only(crop_model, duck_root) -> None:
     ds = BopDataset(duck_root, "train")
     sample, cam = ds.load(0, depth=False), ds.labels[0].camera
@@ -302,7 +339,11 @@ def test_verified_first_pass_places_the_crop_on_the_region_that_votes(crop_model
         p._network = _fake_network(p, bright, blob, p.meta.num_keypoints)
         places = []
         real = p._crop_view
-        p._crop_view = lambda rgb, c, place, shared, real=real, places=places: (places.append(place[0]), real(rgb, c, place, shared))[1]
+        def spy(rgb, c, place, shared, *rest, real=real, places=places):
+            places.append(place[0])
+            return real(rgb, c, place, shared, *rest)
+
+        p._crop_view = spy
         pred = p.predict(rgb, cam)[0]
         first_crops[mode] = places
         assert p.label == ("pvnet" if mode == "all" else f"pvnet:first-{mode}")
