@@ -22,7 +22,14 @@ construction. Choices where the papers are silent:
   at random as above;
 * blur (probability ``blur_prob``): Gaussian with sigma uniform in
   ``blur_sigma`` (0.3, 1.0) pixels of the network input;
-* contrast about the image's mean grey, then brightness, clipped to [0, 255].
+* contrast about the image's mean grey, then brightness, clipped to [0, 255];
+* object-centric crops only, off by default: a share ``background_crops`` of
+  the crops is centred at a point uniform over the image instead of on the
+  object, at the object's scale. Object-centric training otherwise never shows
+  the network an image region without the object at its centre, while the
+  whole-image pass that places the crop looks at all of them; these crops are
+  its negatives (their labels are warped like any other: the object where it
+  falls, usually nowhere).
 
 Every sample's random numbers come from
 ``np.random.SeedSequence([seed, epoch, index])``, so a sample is the same
@@ -62,6 +69,9 @@ class AugmentConfig:
             where objects at 0.5 to 1 m differ in size by 2x).
         crop_shift: object-centric crops only: shift of the object by up to
             this fraction of the crop side per axis (ours: 0.15).
+        background_crops: object-centric crops only: the probability that a
+            crop is centred at a random point of the image instead of on the
+            object (0: never, every profile's default).
     """
 
     enabled: bool = True
@@ -74,9 +84,10 @@ class AugmentConfig:
     contrast: tuple[float, float] = (0.9, 1.1)
     crop_scale_range: tuple[float, float] = (0.7, 1.4)
     crop_shift: float = 0.15
+    background_crops: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("crop_prob", "blur_prob"):
+        for name in ("crop_prob", "blur_prob", "background_crops"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise PvbenchError(f"augmentation '{name}' must be in [0, 1], got {getattr(self, name)!r}")
         if not 0.0 <= self.crop_shift <= 0.5:
@@ -204,13 +215,18 @@ def augment_object_crop(
     a factor uniform in ``config.crop_scale_range``, it is rotated by up to
     ``config.rotation_deg`` about the centre and shifted by up to
     ``config.crop_shift`` of the crop side per axis (the error a first pass
-    makes in finding the object), then blurred and colour-jittered as
+    makes in finding the object), or, with probability
+    ``config.background_crops``, centred at a random point of the image
+    instead (a negative for the whole-image pass), then blurred and colour-jittered as
     :func:`augment_sample` does. Returns the same tuple as :func:`augment_sample`.
     """
     if config.enabled:
         mult = rng.uniform(*config.crop_scale_range)
         angle = rng.uniform(-config.rotation_deg, config.rotation_deg)
         shift = rng.uniform(-config.crop_shift * crop.size, config.crop_shift * crop.size, 2)
+        if config.background_crops > 0 and rng.random() < config.background_crops:  # a negative
+            h, w = rgb.shape[:2]
+            centre = rng.uniform((0.0, 0.0), (w - 1.0, h - 1.0))
     else:
         mult, angle, shift = 1.0, 0.0, np.zeros(2)
     m, s = crop_affine(centre, extent, crop, mult, angle, shift)

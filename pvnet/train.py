@@ -112,7 +112,8 @@ class TrainOptions:
         profile: profile name.
         overrides: profile fields to override (``epochs``, ``steps``,
             ``batch_size``, ``lr``, ``width``, ``input_scale``, ``crop``, ...),
-            and ``crop_scale_range``, the augmentation's object-crop scale jitter.
+            and ``crop_scale_range`` / ``background_crops``, the augmentation's object-crop scale jitter
+            and share of crops centred off the object.
         out: model folder; None: :func:`~pvbench.pvnet.checkpoint.default_model_dir`.
         resume: continue the checkpoint in ``out`` (the settings must match).
         overwrite: replace an existing model folder's checkpoint and log.
@@ -224,6 +225,7 @@ def added_setting_defaults() -> dict[str, Any]:
         if f.default is not dataclasses.MISSING and isinstance(f.default, (int, float, str, bool)):
             out[f"profile.{f.name}"] = f.default
     out["loss.weights.l_proxy"] = LossWeights.l_proxy
+    out["profile.augment.background_crops"] = 0.0
     return out
 
 
@@ -334,6 +336,13 @@ def _resolve_profile(opts: TrainOptions) -> Profile:
             raise PvbenchError("crop_scale_range (--crop-jitter) jitters object-centric crops: the profile "
                                f"'{profile.name}' has none (give --object-crop SIDE)")
         overrides["augment"] = dataclasses.replace(profile.augment, crop_scale_range=tuple(float(v) for v in jitter))
+    negatives = overrides.pop("background_crops", None)
+    if negatives is not None:  # another field of it
+        if not overrides.get("object_crop", profile.object_crop):
+            raise PvbenchError("background_crops (--background-crops) places object-centric crops elsewhere: the "
+                               f"profile '{profile.name}' has none (give --object-crop SIDE)")
+        base = overrides.get("augment", profile.augment)
+        overrides["augment"] = dataclasses.replace(base, background_crops=float(negatives))
     if not opts.augment:
         overrides["augment"] = AugmentConfig(enabled=False)
     if opts.num_workers is not None:

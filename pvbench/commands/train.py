@@ -78,6 +78,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--object-fraction", type=float, help="object diameter / crop side of --object-crop (0.6)")
     g.add_argument("--crop-jitter", metavar="LOW:HIGH",
                    help="object-centric crops: the training scale jitter, a factor uniform in LOW:HIGH (0.7:1.4)")
+    g.add_argument("--background-crops", type=float, metavar="P",
+                   help="object-centric crops: the share centred at a random point of the image instead of on the "
+                        "object, negatives for the whole-image pass (0: off, every profile's default)")
     g.add_argument("--vector-beta", type=float, help="smooth-L1 transition of the vector loss (1: PVNet's)")
     g.add_argument("--proxy-weight", type=float, metavar="W",
                    help="add the proxy voting loss (keypoint-to-ray distance, px) with this weight (0: off)")
@@ -203,6 +206,7 @@ def run(args: argparse.Namespace) -> int:
         "object_crop": args.object_crop, "object_fraction": args.object_fraction, "ema_decay": args.ema, "vector_beta": args.vector_beta,
         "proxy_weight": args.proxy_weight, "amodal": True if args.amodal_branch else args.amodal,
         "amodal_branch": args.amodal_branch, "crop_scale_range": _crop_jitter(args.crop_jitter),
+        "background_crops": args.background_crops,
         "encoder": None if args.encoder is None else ("" if args.encoder == "none" else args.encoder),
     }
     if args.object_crop and args.crop is None:

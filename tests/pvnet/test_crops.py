@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -173,6 +174,56 @@ def test_crop_jitter_option_sets_the_object_crops_scale_jitter(duck_root, tmp_pa
     assert main(["train", "--profile", "tiny", "--data", str(duck_root), "--steps", "1", "--crop-jitter", "0.8:1.2",
                  "--out", str(tmp_path / "y"), "--no-progress"]) == 2
     assert "has none (give --object-crop SIDE)" in capsys.readouterr().err
+
+
+def test_background_crops_are_negatives_placed_off_the_object(duck_root, tmp_path, capsys) -> None:
+    """A share of the object-centric crops centred anywhere in the image, at the object's scale; 0 changes nothing."""
+    from pvbench.cli import main
+    from pvbench.pvnet.checkpoint import load_checkpoint
+
+    source, spec = BopDataset(duck_root, "train"), CropSpec(size=64, object_fraction=0.5)
+    base = AugmentConfig(crop_shift=0.0, rotation_deg=0.0, crop_scale_range=(1.0, 1.0))
+    on = PoseDataset(source, [DUCK], InputSpec(0.5), None, dataclasses.replace(base, background_crops=1.0),
+                     object_crop=spec, seed=4)
+    off = PoseDataset(source, [DUCK], InputSpec(0.5), None, base, object_crop=spec, seed=4)
+    zero = PoseDataset(source, [DUCK], InputSpec(0.5), None, dataclasses.replace(base, background_crops=0.0),
+                       object_crop=spec, seed=4)
+    centres, empty = [], 0
+    for i in range(len(on)):
+        a, b = on[i], off[i]
+        assert b["keypoints_2d"][0].tolist() == pytest.approx([31.5, 31.5], abs=1e-4)  # on the object
+        assert torch.equal(zero[i]["image"], b["image"])  # 0: the same draws, the same crops
+        kp = a["keypoints_2d"].numpy()
+        # the same scale as the object's crop: the keypoints keep their distances, and the labels follow them
+        assert np.linalg.norm(kp[1] - kp[0]) == pytest.approx(np.linalg.norm(b["keypoints_2d"][1] - b["keypoints_2d"][0]), rel=1e-5)
+        centres.append(kp[0])
+        empty += int(not a["mask"].any())
+        if a["mask"].any():  # what is labelled as the object is where its keypoints say it is
+            ys, xs = np.nonzero(a["mask"].numpy())
+            assert np.hypot(xs.mean() - kp[0, 0], ys.mean() - kp[0, 1]) < 0.5 * 64
+    shifts = np.linalg.norm(np.array(centres) - 31.5, axis=1)
+    assert np.median(shifts) > 16 and empty >= 1  # mostly off the object, some without it at all
+    with pytest.raises(PvbenchError, match="'background_crops' must be in \\[0, 1\\], got 1.5"):
+        AugmentConfig(background_crops=1.5)
+    out = tmp_path / "m"
+    argv = ["train", "--profile", "tiny", "--data", str(duck_root), "--steps", "1", "--object-crop", "64",
+            "--background-crops", "0.25", "--out", str(out), "--no-progress"]
+    assert main(argv) == 0
+    assert load_checkpoint(out / "checkpoint.pt").meta.train_config["profile"]["augment"]["background_crops"] == 0.25
+    assert main(["train", "--profile", "tiny", "--data", str(duck_root), "--steps", "1", "--background-crops", "0.2",
+                 "--out", str(tmp_path / "y"), "--no-progress"]) == 2
+    assert "has none (give --object-crop SIDE)" in capsys.readouterr().err
+
+
+def test_a_model_from_before_background_crops_resumes(duck_root, tmp_path) -> None:
+    """A checkpoint whose augmentation lacks the field reads it as 0: no difference for a resume."""
+    from pvbench.pvnet.train import added_setting_defaults, config_differences
+
+    new = {"profile": {"augment": {**AugmentConfig().to_dict()}}}
+    old = {"profile": {"augment": {k: v for k, v in AugmentConfig().to_dict().items() if k != "background_crops"}}}
+    assert config_differences(old, new, added_setting_defaults()) == []
+    new["profile"]["augment"]["background_crops"] = 0.2
+    assert config_differences(old, new, added_setting_defaults()) == ["profile.augment.background_crops: (unset) -> 0.2"]
 
 
 # --- the first pass places the crop ------------------------------------------------------------
