@@ -16,6 +16,8 @@
 #                   every randomisation but that one (the leave-one-out ablation)
 #   tabletop        --randomise --layout tabletop: objects dropped onto a textured plane, cameras on a shell
 #                   (25 images per drop, as BOP's: COUNT / 25 scenes)
+#   ARM+negatives   ARM's training set, trained with --background-crops NEGATIVES (0.2 unless set): a share of
+#                   the crops centred anywhere in the image, negatives for the whole-image pass
 #
 #   bash scripts/transfer_study.sh                                   # every arm, the `cpu` recipe's steps
 #   ARMS=plain,randomised STEPS=1200 bash scripts/transfer_study.sh  # two arms, a short budget
@@ -62,15 +64,27 @@ arm_flags() {
     *) return 1 ;;
   esac
 }
+train_flags() {
+  case "$1" in
+    "") echo "" ;;
+    negatives) echo "--background-crops ${NEGATIVES:-0.2}" ;;
+    *) return 1 ;;
+  esac
+}
+training() { [[ $1 == *+* ]] && echo "${1#*+}" || echo ""; }
 for arm in ${ARMS//,/ }; do
-  arm_flags "$arm" > /dev/null || { echo "ARMS: unknown arm '$arm'; expected some of $ALL_ARMS" >&2; exit 2; }
+  arm_flags "${arm%%+*}" > /dev/null || { echo "ARMS: unknown arm '$arm'; expected some of $ALL_ARMS" >&2; exit 2; }
+  train_flags "$(training "$arm")" > /dev/null \
+    || { echo "ARMS: unknown training '+$(training "$arm")' of arm '$arm'; expected +negatives" >&2; exit 2; }
 done
 
 mkdir -p "$ROOT/protocols"
 for arm in ${ARMS//,/ }; do
-  read -r -a flags <<< "$(arm_flags "$arm")"
-  data="$ROOT/datasets/$OBJECT-train-$arm"
-  if [ "$arm" = plain ] && [ -n "${DATA_PLAIN:-}" ]; then data=$DATA_PLAIN; fi
+  base=${arm%%+*}  # the training set's arm (ARM+negatives trains on ARM's images)
+  read -r -a flags <<< "$(arm_flags "$base")"
+  read -r -a tflags <<< "$(train_flags "$(training "$arm")")"
+  data="$ROOT/datasets/$OBJECT-train-$base"
+  if [ "$base" = plain ] && [ -n "${DATA_PLAIN:-}" ]; then data=$DATA_PLAIN; fi
   echo "== $(date -u +%T) $arm: training set $data (${flags[*]:-the defaults})"
   "$PV" render --objects "$OBJECT" --occlusion 0:0.6 --split train --count "$COUNT" --out "$data" --workers 2 \
     --no-check "${flags[@]}"
@@ -80,9 +94,9 @@ for arm in ${ARMS//,/ }; do
   out="$ws/models/pvnet-$OBJECT-$PROFILE"
   again=()
   [ -f "$out/checkpoint.pt" ] && again=(--resume)
-  echo "== $(date -u +%T) $arm: pvnet${STEPS:+, $STEPS steps}"
+  echo "== $(date -u +%T) $arm: pvnet${STEPS:+, $STEPS steps}${tflags[*]:+ (${tflags[*]})}"
   "$PV" train --variant pvnet --objects "$OBJECT" --data "$data" --profile "$PROFILE" ${STEPS:+--steps "$STEPS"} \
-    --out "$out" --no-progress "${again[@]}"
+    --out "$out" --no-progress "${tflags[@]}" "${again[@]}"
   if [ -f "$ws/results/results.csv" ]; then
     echo "== $(date -u +%T) $arm: already scored ($ws/results)"
   else

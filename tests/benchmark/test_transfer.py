@@ -103,3 +103,9 @@ def test_the_study_script_refuses_an_unknown_arm_before_any_work(tmp_path):
     assert proc.returncode == 2
     assert "ARMS: unknown arm 'no-glitter'" in proc.stderr
     assert not (tmp_path / "t").exists()
+    env["ARMS"] = "plain,randomised+glitter"
+    proc = subprocess.run(["bash", str(ROOT / "scripts" / "transfer_study.sh")], capture_output=True, text=True,
+                          env=env, timeout=60)
+    assert proc.returncode == 2
+    assert "ARMS: unknown training '+glitter' of arm 'randomised+glitter'; expected +negatives" in proc.stderr
+    assert not (tmp_path / "t").exists()
