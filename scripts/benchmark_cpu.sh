@@ -16,6 +16,9 @@
 #   PARTS=duck:1,duck:2,cat:0 bash scripts/benchmark_cpu.sh
 #   PROFILE=tiny TRAIN_COUNT=24 TEST_COUNT=4 VC_STEPS=20 STEPS=40 PVBENCH_WORKSPACE=/tmp/b bash scripts/benchmark_cpu.sh
 #                                                       # a smoke run of the script (minutes)
+#   STEPS=7000 PVBENCH_WORKSPACE=workspace/cpu7000-benchmark PARTS=duck:0 bash scripts/benchmark_cpu.sh
+#                                                       # pvnet at 7,000 steps, cos-pvnet at 5,600: the 30
+#                                                       # minutes of a 2-core CPU with native bf16
 #   VARIANTS=cos-pvnet PARTS=duck:0,duck:1 bash scripts/benchmark_cpu.sh
 #                                                       # (re)train and re-score only these models; the
 #                                                       # other rows of the results, the oracle's too, are kept
@@ -42,7 +45,10 @@ PARTS=${PARTS:-duck:0,duck:1,duck:2,cat:0}
 TRAIN_COUNT=${TRAIN_COUNT:-1600}
 TEST_COUNT=${TEST_COUNT:-60}
 VC_STEPS=${VC_STEPS:-1500}
-STEPS=${STEPS:-}          # pvnet's and cos-pvnet's steps; empty: the profile's own (a smoke run sets fewer)
+STEPS=${STEPS:-}          # pvnet's steps; empty: the profile's own (a smoke run sets fewer)
+# cos-pvnet's: the profile gives it 0.8 of pvnet's (its speed, so that both train for about the same time);
+# with STEPS set, 0.8 x STEPS unless COS_STEPS says otherwise
+if [ -n "$STEPS" ]; then COS_STEPS=${COS_STEPS:-$(( STEPS * 4 / 5 ))}; else COS_STEPS=${COS_STEPS:-}; fi
 PROFILE=${PROFILE:-cpu}   # tiny: a smoke run of the script itself
 # the pose refinement scored beside PnP's poses: the rotation search (and its stages: joint, contour) for
 # the cpu profile's two-stage models
@@ -95,7 +101,7 @@ for part in ${PARTS//,/ }; do
   fi
   if wanted cos-pvnet; then
     log "$obj seed $seed: cos-pvnet"
-    train "$MODELS/cos-pvnet-$obj-$PROFILE$sfx" --variant cos-pvnet "${common[@]}" ${STEPS:+--steps "$STEPS"}
+    train "$MODELS/cos-pvnet-$obj-$PROFILE$sfx" --variant cos-pvnet "${common[@]}" ${COS_STEPS:+--steps "$COS_STEPS"}
   fi
   log "$obj seed $seed: evaluate $VARIANTS on every protocol ($TEST_COUNT images each; other rows kept)"
   names=""
