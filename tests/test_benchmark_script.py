@@ -8,6 +8,7 @@ headline CSV) and its resume behaviour are tested.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import subprocess
 import sys
@@ -41,6 +42,8 @@ def test_benchmark_script_runs_every_model_and_protocol_and_resumes(tmp_path: Pa
     models = ws / "models"
     first = _digests(models)
     assert set(first) == {"pvnet-duck-tiny", "pvnet-vc-duck-tiny", "pvnet+vc-head-duck-tiny", "cos-pvnet-duck-tiny"}
+    steps = {m: json.loads((models / m / "model.json").read_text())["total_steps"] for m in first}
+    assert steps["pvnet-duck-tiny"] == 40 and steps["cos-pvnet-duck-tiny"] == 32  # 0.8 x STEPS: the same time
     df = pd.read_csv(ws / "results" / "results.csv")
     protocols = set(df["protocol"])
     assert {"lm", "lmo", "occ-mixed"} <= protocols
