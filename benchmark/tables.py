@@ -424,17 +424,18 @@ def diagnostics_table(df: pd.DataFrame, protocol: str) -> Table:
     Wilcoxon signed-rank test of the keypoint error against ``pvnet`` on the
     same targets. These tell variants apart while pose accuracy is still near
     zero (short CPU training). For a two-stage model also the share of targets
-    whose first crop (placed by the whole-image pass) landed on them: its
-    centre within :data:`FIRST_CROP_ON_OFF` of the target's projected diameter
-    from the true centre, its size within :data:`FIRST_CROP_ON_SCALE` of the
-    true one ("-" for whole-image models, the oracle and rows older than format 6).
+    whose first crop (placed by the whole-image pass) is centred on them: within
+    :data:`FIRST_CROP_ON_OFF` of the target's projected diameter of its true
+    centre ("-" for whole-image models, the oracle and rows older than format
+    6). Its size is not part of the test: the re-centred second crop takes its
+    size from the first crop's pose.
     """
     from scipy.stats import wilcoxon
 
     sub = df[df["protocol"] == protocol]
     methods = _methods(sub)
     header = ["method", "targets", "pose found %", "mean mask IoU", "median keypoint error (px)",
-              "median change vs pvnet (px)", "Wilcoxon p", "first crop on target %"]
+              "median change vs pvnet (px)", "Wilcoxon p", "first crop centred %"]
     rows, long = [], []
     for m in methods:
         s = sub[sub["method"] == m]
@@ -465,29 +466,26 @@ def diagnostics_table(df: pd.DataFrame, protocol: str) -> Table:
                  ["95% bootstrap CIs in brackets; a target without voted keypoints counts as infinitely far (so a median can be inf).",
                   "change vs pvnet: median of the paired differences over targets where both have keypoints (negative: closer); "
                   "Wilcoxon signed-rank test on those pairs.",
-                  f"first crop on target: a two-stage model's first crop centred within {FIRST_CROP_ON_OFF:g} of the "
-                  f"target's projected diameter of its true centre, at {1 / FIRST_CROP_ON_SCALE:.2f}-{FIRST_CROP_ON_SCALE:.2f}x "
-                  "its true size (a target where the whole-image pass found nothing counts as a miss)."], long)
+                  f"first crop centred: a two-stage model's first crop centred within {FIRST_CROP_ON_OFF:g} of the "
+                  "target's projected diameter of its true centre (a target where the whole-image pass found nothing "
+                  "counts as a miss; the results' first_crop_scale column has the crop's size)."], long)
 
 
-#: a first crop is on its target when its centre is within this share of the target's projected diameter ...
+#: a first crop is centred on its target when within this share of the target's projected diameter of its centre
 FIRST_CROP_ON_OFF = 0.25
-#: ... and its size within this factor of the true one
-FIRST_CROP_ON_SCALE = 1.25
 
 
 def first_crop_on_target(rows: pd.DataFrame) -> float:
-    """% of ``rows`` whose first crop landed on the target (NaN where no row is a two-stage model's)."""
+    """% of ``rows`` whose first crop is centred on the target (NaN where no row is a two-stage model's)."""
     if "first_crop_off" not in rows.columns:
         return np.nan
     off = pd.to_numeric(rows["first_crop_off"], errors="coerce").to_numpy(np.float64)
-    scale = pd.to_numeric(rows["first_crop_scale"], errors="coerce").to_numpy(np.float64)
     fmt = pd.to_numeric(rows["results_format"], errors="coerce").to_numpy(np.float64)
     known = fmt >= 6  # a method with no first crop at all (a whole-image model, the oracle) has none finite
     if not known.any() or not np.isfinite(off[known]).any():
         return np.nan
     with np.errstate(invalid="ignore"):
-        on = (off < FIRST_CROP_ON_OFF) & (scale < FIRST_CROP_ON_SCALE) & (scale > 1 / FIRST_CROP_ON_SCALE)
+        on = off < FIRST_CROP_ON_OFF
     return 100 * float(np.mean(on[known]))
 
 

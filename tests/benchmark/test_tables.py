@@ -90,11 +90,12 @@ def test_diagnostics_table_medians_and_paired_test():
     assert rec["cos-pvnet"]["kp_median"] > 20.0  # the missing quarter counts as infinitely far
     assert rec["cos-pvnet"]["kp_change_vs_pvnet"] == 0.0 or np.isnan(rec["cos-pvnet"]["kp_change_vs_pvnet"])
     assert rows["oracle"][5] == "-" and rows["pvnet"][6] == "-"
-    # the first crop: on the target for a quarter of pvnet's, off it (or too large, or not found) elsewhere
+    # the first crop: centred on the target for a quarter of pvnet's, off it (or not found) elsewhere; its size
+    # is not part of the test
     mine = lmo & (df["variant"] == "pvnet")
     df.loc[mine, "first_crop_off"] = np.where(np.arange(n) % 4 == 0, 0.1, 0.6)
-    df.loc[lmo & (df["variant"] == "pvnet-vc"), "first_crop_scale"] = np.where(np.arange(n) % 2 == 0, 1.1, 1.5)
-    df.loc[lmo & (df["variant"] == "pvnet-vc"), "first_crop_off"] = 0.1
+    df.loc[lmo & (df["variant"] == "pvnet-vc"), "first_crop_scale"] = np.where(np.arange(n) % 2 == 0, 1.1, 6.0)
+    df.loc[lmo & (df["variant"] == "pvnet-vc"), "first_crop_off"] = np.where(np.arange(n) % 2 == 0, 0.1, 0.3)
     df.loc[cos, "first_crop_off"] = np.where(np.arange(n) % 4 == 0, np.nan, 0.1)  # no first crop: a miss
     rows = {r[0]: r for r in diagnostics_table(_method_column(df), "lmo").rows}
     assert rows["pvnet"][7] == f"{100 * np.mean(np.arange(n) % 4 == 0):.0f}"
