@@ -184,7 +184,7 @@ def _quality(ds: BopDataset, sample, lab, gt_id: int, est: _Estimate, pts: np.nd
 def _first_crop(p, ds: BopDataset, lab, gt_id: int, n_keypoints: int) -> dict:
     """``first_crop_off`` and ``first_crop_scale`` of a network's prediction ``p`` (NaN without a first crop: the
     oracle, a whole-image model, or nothing found): where the first stage placed its crop against the target."""
-    crops = getattr(p, "crops", ()) if p is not None else ()
+    crops = p.crops if p is not None else ()
     if not crops:
         return {"first_crop_off": np.nan, "first_crop_scale": np.nan}
     centre, extent = crops[0]

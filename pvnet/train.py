@@ -323,6 +323,13 @@ def _loss_options(variant: str, spec: InputSpec) -> dict[str, Any]:
 # --- the set-up --------------------------------------------------------------------------------
 
 
+#: overrides that set a field of the augmentation for object-centric crops: (name, CLI flag, what it does, type)
+_OBJECT_CROP_AUGMENT = (
+    ("crop_scale_range", "--crop-jitter", "jitters object-centric crops", lambda v: tuple(float(x) for x in v)),
+    ("background_crops", "--background-crops", "places object-centric crops elsewhere", float),
+)
+
+
 def _resolve_profile(opts: TrainOptions) -> Profile:
     """The profile, with the variant's settings, the strategy's and the user's overrides."""
     if opts.strategy not in STRATEGIES:
@@ -330,19 +337,17 @@ def _resolve_profile(opts: TrainOptions) -> Profile:
     profile = get_profile(opts.profile).for_variant(opts.variant)
     profile = dataclasses.replace(profile, **STRATEGY_SETTINGS[opts.strategy])
     overrides = dict(opts.overrides)
-    jitter = overrides.pop("crop_scale_range", None)
-    if jitter is not None:  # one field of the profile's augmentation
+    # fields of the profile's augmentation that act on object-centric crops only
+    fields = {}
+    for name, flag, what, convert in _OBJECT_CROP_AUGMENT:
+        value = overrides.pop(name, None)
+        if value is None:
+            continue
         if not overrides.get("object_crop", profile.object_crop):
-            raise PvbenchError("crop_scale_range (--crop-jitter) jitters object-centric crops: the profile "
-                               f"'{profile.name}' has none (give --object-crop SIDE)")
-        overrides["augment"] = dataclasses.replace(profile.augment, crop_scale_range=tuple(float(v) for v in jitter))
-    negatives = overrides.pop("background_crops", None)
-    if negatives is not None:  # another field of it
-        if not overrides.get("object_crop", profile.object_crop):
-            raise PvbenchError("background_crops (--background-crops) places object-centric crops elsewhere: the "
-                               f"profile '{profile.name}' has none (give --object-crop SIDE)")
-        base = overrides.get("augment", profile.augment)
-        overrides["augment"] = dataclasses.replace(base, background_crops=float(negatives))
+            raise PvbenchError(f"{name} ({flag}) {what}: the profile '{profile.name}' has none (give --object-crop SIDE)")
+        fields[name] = convert(value)
+    if fields:
+        overrides["augment"] = dataclasses.replace(profile.augment, **fields)
     if not opts.augment:
         overrides["augment"] = AugmentConfig(enabled=False)
     if opts.num_workers is not None:
