@@ -18,7 +18,9 @@
 #                                                       # a smoke run of the script (minutes)
 #   STEPS=7000 PVBENCH_WORKSPACE=workspace/cpu7000-benchmark PARTS=duck:0 bash scripts/benchmark_cpu.sh
 #                                                       # pvnet at 7,000 steps, cos-pvnet at 5,600: the 30
-#                                                       # minutes of a 2-core CPU with native bf16
+#                                                       # minutes of a 2-core CPU with native bf16 (its parts
+#                                                       # and headline stay in that workspace's results/)
+#   DRY_RUN=1 STEPS=7000 bash scripts/benchmark_cpu.sh   # the resolved plan (steps, where rows go); runs nothing
 #   VARIANTS=cos-pvnet PARTS=duck:0,duck:1 bash scripts/benchmark_cpu.sh
 #                                                       # (re)train and re-score only these models; the
 #                                                       # other rows of the results, the oracle's too, are kept
@@ -61,11 +63,21 @@ for v in ${VARIANTS//,/ }; do
   case ",$ALL_VARIANTS," in *",$v,"*) ;; *) echo "VARIANTS: unknown model '$v'; expected some of $ALL_VARIANTS" >&2; exit 2;; esac
 done
 wanted() { case ",$VARIANTS," in *",$1,"*) return 0;; *) return 1;; esac; }
+# the committed figures are the cpu profile's at its own lengths: a run of the profile (STEPS and COS_STEPS
+# unset) writes docs/, any other keeps its parts and headline in its workspace unless PARTS_DIR / HEADLINE
+# say otherwise (so that a run at other lengths never mixes with, or replaces, the committed parts)
+if [ "$PROFILE" = cpu ] && [ -z "$STEPS$COS_STEPS" ]; then committed=1; else committed=0; fi
 # the headline figures (pvbench tables --headline): docs/results.csv for the real run
-if [ "$PROFILE" = cpu ]; then HEADLINE=${HEADLINE:-docs/results.csv}; else HEADLINE=${HEADLINE:-$PVBENCH_WORKSPACE/results/headline-copy.csv}; fi
+if [ $committed = 1 ]; then HEADLINE=${HEADLINE:-docs/results.csv}; else HEADLINE=${HEADLINE:-$PVBENCH_WORKSPACE/results/headline-copy.csv}; fi
 # each part's rows, one file per part: the headline figures are tabled from every part found there
-if [ "$PROFILE" = cpu ]; then PARTS_DIR=${PARTS_DIR:-docs/runs/cpu}; else PARTS_DIR=${PARTS_DIR:-$PVBENCH_WORKSPACE/results/parts}; fi
+if [ $committed = 1 ]; then PARTS_DIR=${PARTS_DIR:-docs/runs/cpu}; else PARTS_DIR=${PARTS_DIR:-$PVBENCH_WORKSPACE/results/parts}; fi
 MODELS="$PVBENCH_WORKSPACE/models"
+if [ -n "${DRY_RUN:-}" ]; then  # the resolved plan, and nothing run
+  echo "profile $PROFILE; pvnet steps ${STEPS:-profile default}; cos-pvnet steps ${COS_STEPS:-profile default}; pvnet-vc $VC_STEPS"
+  echo "parts $PARTS; variants $VARIANTS; models $MODELS"
+  echo "part rows -> $PARTS_DIR; headline -> $HEADLINE"
+  exit 0
+fi
 start=$(date +%s)
 log() { echo "== $(date -u +%T) ($(( ($(date +%s) - start) / 60 )) min) $*"; }
 

@@ -81,3 +81,30 @@ def test_benchmark_script_runs_every_model_and_protocol_and_resumes(tmp_path: Pa
     # the part file after a partial re-score: still every model's rows
     assert len(read_results(ws / "results" / "parts" / "duck-seed0.csv.gz")) == len(df)
     assert "VARIANTS: unknown model 'pvnet-x'" in _run(ws, rc=2, VARIANTS="pvnet-x")
+
+
+def _plan(tmp_path: Path, **extra: str) -> str:
+    unset = ("PROFILE", "STEPS", "COS_STEPS", "PARTS_DIR", "HEADLINE")  # nothing of the caller's shell
+    env = {k: v for k, v in os.environ.items() if k not in unset}
+    env.update(DRY_RUN="1", PVBENCH_WORKSPACE=str(tmp_path / "ws"), VENV=str(VENV), **extra)
+    proc = subprocess.run(["bash", str(ROOT / "scripts" / "benchmark_cpu.sh")], capture_output=True, text=True,
+                          env=env, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout
+
+
+def test_only_the_profile_own_lengths_write_the_committed_parts(tmp_path: Path) -> None:
+    # the cpu profile at its own steps writes the committed part files and headline
+    own = _plan(tmp_path, PROFILE="cpu")
+    assert "part rows -> docs/runs/cpu; headline -> docs/results.csv" in own
+    assert "pvnet steps profile default; cos-pvnet steps profile default" in own
+    # at other lengths its rows stay in the workspace: they never replace the committed parts
+    longer = _plan(tmp_path, PROFILE="cpu", STEPS="7000")
+    assert "pvnet steps 7000; cos-pvnet steps 5600" in longer
+    assert f"part rows -> {tmp_path / 'ws'}/results/parts; headline -> {tmp_path / 'ws'}/results/headline-copy.csv" in longer
+    assert "docs/" not in _plan(tmp_path, PROFILE="cpu", COS_STEPS="2000")
+    # where the caller says, there
+    assert "part rows -> /x/parts; headline -> /x/h.csv" in _plan(tmp_path, PROFILE="cpu", STEPS="7000",
+                                                                   PARTS_DIR="/x/parts", HEADLINE="/x/h.csv")
+    # nothing was made
+    assert not (tmp_path / "ws").exists()
