@@ -9,7 +9,7 @@ registry entry's ``profiles``, applied by :meth:`Profile.for_variant`).
 profile   input                     width batch length      lr (Adam)   schedule
 ========= ========================= ===== ===== =========== =========== ==================
 ``tiny``  64x64 crops at scale 0.25 0.25  8     200 steps   5e-3        warm-up 10, cosine
-``cpu``   96x96 object-centric      0.5   16    3000 steps* 1e-3        warm-up 50, cosine
+``cpu``   96x96 object-centric      0.5   16    7000 steps* 1e-3        warm-up 50, cosine
 ``paper`` 480x640 (whole image)     1.0   32/20 200/100 ep. 1e-3        x0.5 / 20 epochs
 ========= ========================= ===== ===== =========== =========== ==================
 
@@ -37,17 +37,19 @@ every variant so that they compare:
   surroundings, at one scale whatever the distance;
 * the encoder starts from ``geometry``, pretrained once on pvbench's own
   renders (:mod:`pvbench.pvnet.pretrain`; the papers start from ImageNet
-  weights, which cannot be had offline): without it the same 3,000 steps
-  pass the 2D-projection test for 15% of ``lm`` targets instead of 57.5%;
+  weights, which cannot be had offline): without it 3,000 steps pass the
+  2D-projection test for 15% of ``lm`` targets instead of 57.5%;
 * Adam at 1e-3 (at 2e-3 the keypoint error was higher), a 50-step
-  warm-up and a cosine decay to 2% of it, 3,000 steps of batch 16, which
-  hold ``pvnet`` to about 30 minutes on a 2-core CPU without native bf16
-  (AMD EPYC, AVX2: duck 30-31 minutes of running time, cat 34-37, the
-  first epoch's image decoding included) and about 11 on one with it.
-  \* ``cos-pvnet`` computes about 0.8x ``pvnet``'s steps per second (on
-  the CPU with native bf16; 0.68x on the AVX2 one, where its 2,400 steps
-  took 34 minutes, about 12% more time than ``pvnet``'s), so its registry
-  entry gives it 2,400: every variant gets about the same time,
+  warm-up and a cosine decay to 2% of it, 7,000 steps of batch 16: the
+  30 minutes of a 2-core CPU with native bf16 (AMD EPYC with AVX-512:
+  24-26 minutes of the two cores for ``pvnet`` on duck and cat). There
+  they lift ``lmo`` over the 50% of the goal, where 3,000 steps (10-12.5
+  minutes there) leave it at 43-52% (docs/results.md, "Training
+  length"). On a CPU without native bf16 (AVX2, fp32) 3,000 steps are
+  its 30 minutes (``--steps 3000``; 7,000 take 70-85 there).
+  \* ``cos-pvnet`` computes about 0.8x ``pvnet``'s steps per second on
+  the CPU with native bf16 (0.68x on the AVX2 one), so its registry
+  entry gives it 5,600: every variant gets about the same time,
   not the same steps, and its models say so (a ``deviations`` note in
   ``model.json`` and the tables' footnotes);
 * the object crop's scale jitter narrowed to x0.85-1.2 (the papers'
@@ -329,8 +331,8 @@ register_profile(Profile(
 ))
 register_profile(Profile(
     name="cpu",
-    description="a real CPU run: object-centric crops, the pretrained encoder, 3,000 steps (cos-pvnet 2,400: at most 30 minutes on 2 cores)",
-    input_scale=0.5, crop=(96, 96), width=0.5, batch_size=16, epochs=None, steps=3000,
+    description="a real CPU run: object-centric crops, the pretrained encoder, 7,000 steps (cos-pvnet 5,600: 30 minutes on 2 cores with native bf16)",
+    input_scale=0.5, crop=(96, 96), width=0.5, batch_size=16, epochs=None, steps=7000,
     lr=1e-3, lr_schedule="cosine", warmup_steps=50, checkpoint_every=500, amp="auto",
     object_crop=96, object_fraction=0.6, encoder="geometry", vector_beta=0.1,
     augment=AugmentConfig(crop_scale_range=(0.85, 1.2)),

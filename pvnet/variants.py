@@ -86,10 +86,10 @@ def pvnet_vc(**cfg: Any) -> VotingNet:
     "cos-pvnet", extra_loss=cos_weight_term, pixel_filter="cos-pvnet", oracle_conf=cos_oracle_conf,
     profiles={
         "tiny": {"model_options": {"wsl_rates": (1, 2, 3)}},
-        # the 30-minute budget: cos-pvnet computes about 0.8x pvnet's steps per second on 2 cores
-        # (7,500 steps took 32.1 and 34.7 min against pvnet's 25.6 and 27.2), so the cpu profile gives it
-        # 0.8x pvnet's steps
-        "cpu": {"steps": 2400, "model_options": {"wsl_rates": (1, 2, 4)}},
+        # the 30-minute budget: cos-pvnet computes about 0.8x pvnet's steps per second on 2 cores with
+        # native bf16 (7,500 steps took 32.1 and 34.7 min against pvnet's 25.6 and 27.2), so the cpu profile
+        # gives it 0.8x pvnet's steps
+        "cpu": {"steps": 5600, "model_options": {"wsl_rates": (1, 2, 4)}},
         "paper": {"batch_size": 20, "epochs": 100},
     },
 )

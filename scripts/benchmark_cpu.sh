@@ -12,15 +12,15 @@
 # rows ':search'; REFINE=joint scores the first three only, REFINE=contour the first two)) and `pvbench tables`.
 #
 #   bash scripts/benchmark_cpu.sh                       # everything (several hours on 2 cores)
-#   PARTS=duck:0 bash scripts/benchmark_cpu.sh          # one part: duck, seed 0 (about two hours here)
+#   PARTS=duck:0 bash scripts/benchmark_cpu.sh          # one part: duck, seed 0 (about 90 minutes here)
 #   PARTS=duck:1,duck:2,cat:0 bash scripts/benchmark_cpu.sh
 #   PROFILE=tiny TRAIN_COUNT=24 TEST_COUNT=4 VC_STEPS=20 STEPS=40 PVBENCH_WORKSPACE=/tmp/b bash scripts/benchmark_cpu.sh
 #                                                       # a smoke run of the script (minutes)
-#   STEPS=7000 PVBENCH_WORKSPACE=workspace/cpu7000-benchmark PARTS=duck:0 bash scripts/benchmark_cpu.sh
-#                                                       # pvnet at 7,000 steps, cos-pvnet at 5,600: the 30
-#                                                       # minutes of a 2-core CPU with native bf16 (its parts
-#                                                       # and headline stay in that workspace's results/)
-#   DRY_RUN=1 STEPS=7000 bash scripts/benchmark_cpu.sh   # the resolved plan (steps, where rows go); runs nothing
+#   STEPS=3000 PVBENCH_WORKSPACE=workspace/cpu3000-benchmark PARTS=duck:0 bash scripts/benchmark_cpu.sh
+#                                                       # pvnet at 3,000 steps, cos-pvnet at 2,400: the 30
+#                                                       # minutes of a 2-core CPU without native bf16 (its
+#                                                       # parts and headline stay in that workspace's results/)
+#   DRY_RUN=1 STEPS=3000 bash scripts/benchmark_cpu.sh   # the resolved plan (steps, where rows go); runs nothing
 #   VARIANTS=cos-pvnet PARTS=duck:0,duck:1 bash scripts/benchmark_cpu.sh
 #                                                       # (re)train and re-score only these models; the
 #                                                       # other rows of the results, the oracle's too, are kept

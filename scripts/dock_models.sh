@@ -22,7 +22,10 @@ COUNT=${COUNT:-600}
 DISTANCE=${DISTANCE:-0.5:3.0}
 PROFILE=${PROFILE:-cpu}
 VC_STEPS=${VC_STEPS:-1500}
-STEPS=${STEPS:-}          # pvnet's and cos-pvnet's steps; empty: the profile's own (a smoke run sets fewer)
+# pvnet's and cos-pvnet's steps: for the cpu profile those of the committed study's models (3,000 and 2,400,
+# the 30 minutes of a CPU without native bf16); empty: the profile's own (a smoke run sets fewer)
+if [ "$PROFILE" = cpu ]; then STEPS=${STEPS:-3000}; COS_STEPS=${COS_STEPS:-2400}
+else STEPS=${STEPS:-}; COS_STEPS=${COS_STEPS:-$STEPS}; fi
 NEAR_COUNT=${NEAR_COUNT:-300}   # 0: the first study's models, without close views (names without -near)
 DATA="$PVBENCH_WORKSPACE/datasets/dock-robot"
 MODELS_DIR="$PVBENCH_WORKSPACE/models"
@@ -59,6 +62,6 @@ train "$MODELS_DIR/pvnet-vc-$TAG-$PROFILE" --variant pvnet-vc "${data_args[@]}" 
 # the study of the first two before the longest training, so that a stopped run has their rows
 MODELS="$MODELS_DIR/pvnet-$TAG-$PROFILE,$MODELS_DIR/pvnet-vc-$TAG-$PROFILE" \
   EPISODES=${EPISODES:-30} bash scripts/dock_benchmark.sh
-train "$MODELS_DIR/cos-pvnet-$TAG-$PROFILE" --variant cos-pvnet "${data_args[@]}" ${STEPS:+--steps "$STEPS"}
+train "$MODELS_DIR/cos-pvnet-$TAG-$PROFILE" --variant cos-pvnet "${data_args[@]}" ${COS_STEPS:+--steps "$COS_STEPS"}
 MODELS="$MODELS_DIR/pvnet-$TAG-$PROFILE,$MODELS_DIR/pvnet-vc-$TAG-$PROFILE,$MODELS_DIR/cos-pvnet-$TAG-$PROFILE" \
   EPISODES=${EPISODES:-30} bash scripts/dock_benchmark.sh

@@ -19,7 +19,7 @@
 #   ARM+negatives   ARM's training set, trained with --background-crops NEGATIVES (0.2 unless set): a share of
 #                   the crops centred anywhere in the image, negatives for the whole-image pass
 #
-#   bash scripts/transfer_study.sh                                   # every arm, the `cpu` recipe's steps
+#   bash scripts/transfer_study.sh                                   # every arm, 3,000 steps (the committed arms')
 #   ARMS=plain,randomised STEPS=1200 bash scripts/transfer_study.sh  # two arms, a short budget
 #   DATA_PLAIN=workspace/cpu-benchmark/datasets/duck-train ARMS=plain,no-backdrop STEPS=1200 bash scripts/transfer_study.sh
 #   DATA_PLAIN=workspace/cpu-benchmark/datasets/duck-train ARMS=no-distractors KEEP=docs/runs/transfer bash scripts/transfer_study.sh
@@ -40,8 +40,10 @@ PY="$VENV/bin/python"
 ALL_ARMS="plain,randomised,no-lights,no-shadows,no-ambient,no-materials,no-textures,no-effects,no-distractors,no-backdrop,tabletop"
 ARMS=${ARMS:-$ALL_ARMS}
 OBJECT=${OBJECT:-duck}
-STEPS=${STEPS:-}          # empty: the profile's own
 PROFILE=${PROFILE:-cpu}
+# the length of the committed arms (docs/runs/transfer), 3,000 steps, for the cpu profile, so that an arm
+# added later tables with them; STEPS=7000 for the profile's own length (then score every arm at it)
+if [ "$PROFILE" = cpu ]; then STEPS=${STEPS:-3000}; else STEPS=${STEPS:-}; fi  # empty: the profile's own
 COUNT=${COUNT:-1600}
 TEST_COUNT=${TEST_COUNT:-60}
 ROOT=${ROOT:-workspace/transfer}

@@ -99,12 +99,12 @@ def test_only_the_profile_own_lengths_write_the_committed_parts(tmp_path: Path) 
     assert "part rows -> docs/runs/cpu; headline -> docs/results.csv" in own
     assert "pvnet steps profile default; cos-pvnet steps profile default" in own
     # at other lengths its rows stay in the workspace: they never replace the committed parts
-    longer = _plan(tmp_path, PROFILE="cpu", STEPS="7000")
-    assert "pvnet steps 7000; cos-pvnet steps 5600" in longer
+    longer = _plan(tmp_path, PROFILE="cpu", STEPS="3000")
+    assert "pvnet steps 3000; cos-pvnet steps 2400" in longer
     assert f"part rows -> {tmp_path / 'ws'}/results/parts; headline -> {tmp_path / 'ws'}/results/headline-copy.csv" in longer
     assert "docs/" not in _plan(tmp_path, PROFILE="cpu", COS_STEPS="2000")
     # where the caller says, there
-    assert "part rows -> /x/parts; headline -> /x/h.csv" in _plan(tmp_path, PROFILE="cpu", STEPS="7000",
+    assert "part rows -> /x/parts; headline -> /x/h.csv" in _plan(tmp_path, PROFILE="cpu", STEPS="3000",
                                                                    PARTS_DIR="/x/parts", HEADLINE="/x/h.csv")
     # nothing was made
     assert not (tmp_path / "ws").exists()
