@@ -18,7 +18,7 @@ rate is no lower than the baseline's.
 script keeps with ``KEEP=DIR``, or a benchmark part's file), so arms scored in other workspaces or on
 other days table together:
 
-    python -m pvbench.benchmark.transfer ROOT plain=docs/runs/cpu/duck-seed0.csv.gz \
+    python -m pvbench.benchmark.transfer ROOT plain=docs/runs/cpu-3000/duck-seed0.csv.gz \
         randomised=docs/runs/transfer/randomised-duck.csv.gz --method pvnet:search
 """
 
