@@ -29,7 +29,20 @@ construction. Choices where the papers are silent:
   the network an image region without the object at its centre, while the
   whole-image pass that places the crop looks at all of them; these crops are
   its negatives (their labels are warped like any other: the object where it
-  falls, usually nowhere).
+  falls, usually nowhere);
+* a strong colour jitter, off by default (``colour_prob``, ``pvbench train
+  --colour-aug P``): with probability P a sample's saturation is scaled by a
+  factor in ``saturation`` (0.5, 1.5) about its grey, each channel is
+  multiplied by its own gain in ``colour_gain`` (0.6, 1.4) and shifted by
+  its own offset of up to ``colour_offset`` (25) levels, before the
+  contrast and brightness. The ranges are those of the colour augmentation
+  that GDRNPP (after AAE) trains on synthetic images with, where
+  multiplication by 0.6-1.4 and addition of up to 25 levels are two of its
+  operations (per channel for some samples; the whole applied to 80% of
+  them); here all three act on every chosen sample, per channel: colour
+  casts such as a tinted light or water's attenuation of red, which the
+  papers' +-10% of brightness and contrast do not cover. At 0 it draws
+  nothing, so every other draw stays as it was.
 
 Every sample's random numbers come from
 ``np.random.SeedSequence([seed, epoch, index])``, so a sample is the same
@@ -49,7 +62,7 @@ from pvbench.errors import PvbenchError
 
 from .crops import CropSpec, apply_affine, crop_affine, warp_image, warp_labels
 
-__all__ = ["NO_AUGMENT", "AugmentConfig", "augment_object_crop", "augment_sample"]
+__all__ = ["NO_AUGMENT", "AugmentConfig", "augment_object_crop", "augment_sample", "colour_jitter"]
 
 
 @dataclass(frozen=True)
@@ -72,6 +85,11 @@ class AugmentConfig:
         background_crops: object-centric crops only: the probability that a
             crop is centred at a random point of the image instead of on the
             object (0: never, every profile's default).
+        colour_prob: the probability of the strong colour jitter (0: never,
+            every profile's default).
+        colour_gain: its per-channel gain range.
+        colour_offset: its per-channel offset bound, levels of 0..255.
+        saturation: its saturation factor range (0: grey, 1: unchanged).
     """
 
     enabled: bool = True
@@ -85,17 +103,26 @@ class AugmentConfig:
     crop_scale_range: tuple[float, float] = (0.7, 1.4)
     crop_shift: float = 0.15
     background_crops: float = 0.0
+    colour_prob: float = 0.0
+    colour_gain: tuple[float, float] = (0.6, 1.4)
+    colour_offset: float = 25.0
+    saturation: tuple[float, float] = (0.5, 1.5)
 
     def __post_init__(self) -> None:
-        for name in ("crop_prob", "blur_prob", "background_crops"):
+        for name in ("crop_prob", "blur_prob", "background_crops", "colour_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise PvbenchError(f"augmentation '{name}' must be in [0, 1], got {getattr(self, name)!r}")
         if not 0.0 <= self.crop_shift <= 0.5:
             raise PvbenchError(f"augmentation 'crop_shift' must be in [0, 0.5], got {self.crop_shift!r}")
-        for name in ("scale_range", "blur_sigma", "brightness", "contrast", "crop_scale_range"):
+        for name in ("scale_range", "blur_sigma", "brightness", "contrast", "crop_scale_range", "colour_gain"):
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
                 raise PvbenchError(f"augmentation '{name}' must be (low, high) with 0 < low <= high, got {(lo, hi)}")
+        lo, hi = self.saturation
+        if not 0 <= lo <= hi:
+            raise PvbenchError(f"augmentation 'saturation' must be (low, high) with 0 <= low <= high, got {(lo, hi)}")
+        if not 0 <= self.colour_offset <= 255:
+            raise PvbenchError(f"augmentation 'colour_offset' must be in [0, 255] levels, got {self.colour_offset!r}")
         if not 0 <= self.rotation_deg <= 180:
             raise PvbenchError(f"augmentation 'rotation_deg' must be in [0, 180], got {self.rotation_deg!r}")
 
@@ -186,13 +213,32 @@ def augment_sample(
 
 
 def _photometric(img: np.ndarray, config: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
-    """Blur (with ``blur_prob``), then contrast about the mean grey and brightness, clipped to 0..255."""
+    """Blur (with ``blur_prob``), the strong colour jitter (with ``colour_prob``), then contrast about the mean
+    grey and brightness, clipped to 0..255."""
     if rng.random() < config.blur_prob:
         img = cv2.GaussianBlur(img, (0, 0), float(rng.uniform(*config.blur_sigma)))
+    if config.colour_prob > 0 and rng.random() < config.colour_prob:  # at 0 nothing is drawn
+        img = colour_jitter(img, config, rng)
     contrast = rng.uniform(*config.contrast)
     brightness = rng.uniform(*config.brightness)
     img = (img - img.mean()) * contrast + img.mean()
     return np.clip(img * brightness, 0.0, 255.0)
+
+
+#: luma weights of the grey a saturation change scales about (ITU-R BT.601)
+_LUMA = np.array([0.299, 0.587, 0.114], np.float32)
+
+
+def colour_jitter(img: np.ndarray, config: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
+    """``img`` (h, w, 3) float32 RGB in 0..255: saturation scaled about each pixel's grey by a factor uniform in
+    ``config.saturation``, then each channel times its own gain uniform in ``config.colour_gain`` plus its own
+    offset uniform in +-``config.colour_offset``, clipped to 0..255."""
+    sat = np.float32(rng.uniform(*config.saturation))
+    gain = rng.uniform(*config.colour_gain, 3).astype(np.float32)
+    offset = rng.uniform(-config.colour_offset, config.colour_offset, 3).astype(np.float32)
+    grey = img @ _LUMA
+    out = grey[..., None] + (img - grey[..., None]) * sat
+    return np.clip(out * gain + offset, 0.0, 255.0)
 
 
 

@@ -112,8 +112,8 @@ class TrainOptions:
         profile: profile name.
         overrides: profile fields to override (``epochs``, ``steps``,
             ``batch_size``, ``lr``, ``width``, ``input_scale``, ``crop``, ...),
-            and ``crop_scale_range`` / ``background_crops``, the augmentation's object-crop scale jitter
-            and share of crops centred off the object.
+            and ``crop_scale_range`` / ``background_crops`` / ``colour_prob``, the augmentation's
+            object-crop scale jitter, share of crops centred off the object and share of strong colour jitter.
         out: model folder; None: :func:`~pvbench.pvnet.checkpoint.default_model_dir`.
         resume: continue the checkpoint in ``out`` (the settings must match).
         overwrite: replace an existing model folder's checkpoint and log.
@@ -225,7 +225,9 @@ def added_setting_defaults() -> dict[str, Any]:
         if f.default is not dataclasses.MISSING and isinstance(f.default, (int, float, str, bool)):
             out[f"profile.{f.name}"] = f.default
     out["loss.weights.l_proxy"] = LossWeights.l_proxy
-    out["profile.augment.background_crops"] = 0.0
+    added_augment = AugmentConfig().to_dict()
+    for name in ("background_crops", "colour_prob", "colour_gain", "colour_offset", "saturation"):
+        out[f"profile.augment.{name}"] = added_augment[name]
     return out
 
 
@@ -323,10 +325,12 @@ def _loss_options(variant: str, spec: InputSpec) -> dict[str, Any]:
 # --- the set-up --------------------------------------------------------------------------------
 
 
-#: overrides that set a field of the augmentation for object-centric crops: (name, CLI flag, what it does, type)
-_OBJECT_CROP_AUGMENT = (
-    ("crop_scale_range", "--crop-jitter", "jitters object-centric crops", lambda v: tuple(float(x) for x in v)),
-    ("background_crops", "--background-crops", "places object-centric crops elsewhere", float),
+#: overrides that set a field of the augmentation: (name, CLI flag, what it does, type, for object-centric crops
+#: only)
+_AUGMENT_OVERRIDES = (
+    ("crop_scale_range", "--crop-jitter", "jitters object-centric crops", lambda v: tuple(float(x) for x in v), True),
+    ("background_crops", "--background-crops", "places object-centric crops elsewhere", float, True),
+    ("colour_prob", "--colour-aug", "jitters the colours", float, False),
 )
 
 
@@ -337,13 +341,13 @@ def _resolve_profile(opts: TrainOptions) -> Profile:
     profile = get_profile(opts.profile).for_variant(opts.variant)
     profile = dataclasses.replace(profile, **STRATEGY_SETTINGS[opts.strategy])
     overrides = dict(opts.overrides)
-    # fields of the profile's augmentation that act on object-centric crops only
+    # fields of the profile's augmentation (some act on object-centric crops only)
     fields = {}
-    for name, flag, what, convert in _OBJECT_CROP_AUGMENT:
+    for name, flag, what, convert, object_crops_only in _AUGMENT_OVERRIDES:
         value = overrides.pop(name, None)
         if value is None:
             continue
-        if not overrides.get("object_crop", profile.object_crop):
+        if object_crops_only and not overrides.get("object_crop", profile.object_crop):
             raise PvbenchError(f"{name} ({flag}) {what}: the profile '{profile.name}' has none (give --object-crop SIDE)")
         fields[name] = convert(value)
     if fields:

@@ -18,12 +18,15 @@
 #                   (25 images per drop, as BOP's: COUNT / 25 scenes)
 #   ARM+negatives   ARM's training set, trained with --background-crops NEGATIVES (0.2 unless set): a share of
 #                   the crops centred anywhere in the image, negatives for the whole-image pass
+#   ARM+colour      ARM's training set, trained with --colour-aug COLOUR (0.8 unless set): a share of the
+#                   samples given a strong colour jitter; ARM+negatives+colour both
 #
 #   bash scripts/transfer_study.sh                                   # every arm, 3,000 steps (the committed arms')
 #   ARMS=plain,randomised STEPS=1200 bash scripts/transfer_study.sh  # two arms, a short budget
 #   DATA_PLAIN=workspace/cpu-benchmark/datasets/duck-train ARMS=plain,no-backdrop STEPS=1200 bash scripts/transfer_study.sh
 #   DATA_PLAIN=workspace/cpu-benchmark/datasets/duck-train ARMS=no-distractors KEEP=docs/runs/transfer bash scripts/transfer_study.sh
 #   PROFILE=tiny COUNT=16 TEST_COUNT=2 STEPS=20 ARMS=plain,no-effects ROOT=/tmp/t bash scripts/transfer_study.sh   # smoke run
+#   DRY_RUN=1 ARMS=plain+colour,randomised+negatives+colour bash scripts/transfer_study.sh   # each arm's flags; runs nothing
 #
 # KEEP=DIR also keeps each scored arm's per-target rows, compact (numbers to 4 digits, no poses), in
 # DIR/ARM-OBJECT.csv.gz (docs/runs/transfer for the real run, committed), so that arms scored in other
@@ -66,19 +69,30 @@ arm_flags() {
     *) return 1 ;;
   esac
 }
-train_flags() {
-  case "$1" in
-    "") echo "" ;;
-    negatives) echo "--background-crops ${NEGATIVES:-0.2}" ;;
-    *) return 1 ;;
-  esac
+train_flags() {  # the trainings after ARM+, '+'-separated (randomised+negatives+colour)
+  local out="" t
+  for t in ${1//+/ }; do
+    case "$t" in
+      negatives) out="$out --background-crops ${NEGATIVES:-0.2}" ;;
+      colour) out="$out --colour-aug ${COLOUR:-0.8}" ;;
+      *) return 1 ;;
+    esac
+  done
+  echo "${out# }"
 }
 training() { [[ $1 == *+* ]] && echo "${1#*+}" || echo ""; }
 for arm in ${ARMS//,/ }; do
   arm_flags "${arm%%+*}" > /dev/null || { echo "ARMS: unknown arm '$arm'; expected some of $ALL_ARMS" >&2; exit 2; }
   train_flags "$(training "$arm")" > /dev/null \
-    || { echo "ARMS: unknown training '+$(training "$arm")' of arm '$arm'; expected +negatives" >&2; exit 2; }
+    || { echo "ARMS: unknown training '+$(training "$arm")' of arm '$arm'; expected +negatives, +colour or both" >&2; exit 2; }
 done
+if [ -n "${DRY_RUN:-}" ]; then  # each arm's render and training flags, and nothing run
+  for arm in ${ARMS//,/ }; do
+    f=$(arm_flags "${arm%%+*}"); t=$(train_flags "$(training "$arm")")
+    echo "$arm: render $OBJECT${f:+ $f}; train pvnet${STEPS:+ --steps $STEPS}${t:+ $t}"
+  done
+  exit 0
+fi
 
 mkdir -p "$ROOT/protocols"
 for arm in ${ARMS//,/ }; do

@@ -81,6 +81,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--background-crops", type=float, metavar="P",
                    help="object-centric crops: the share centred at a random point of the image instead of on the "
                         "object, negatives for the whole-image pass (0: off, every profile's default)")
+    g.add_argument("--colour-aug", type=float, metavar="P",
+                   help="the share of samples given a strong colour jitter: saturation x0.5-1.5, each channel "
+                        "x0.6-1.4 and +-25 levels (GDRNPP's ranges; 0: off, every profile's default)")
     g.add_argument("--vector-beta", type=float, help="smooth-L1 transition of the vector loss (1: PVNet's)")
     g.add_argument("--proxy-weight", type=float, metavar="W",
                    help="add the proxy voting loss (keypoint-to-ray distance, px) with this weight (0: off)")
@@ -206,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
         "object_crop": args.object_crop, "object_fraction": args.object_fraction, "ema_decay": args.ema, "vector_beta": args.vector_beta,
         "proxy_weight": args.proxy_weight, "amodal": True if args.amodal_branch else args.amodal,
         "amodal_branch": args.amodal_branch, "crop_scale_range": _crop_jitter(args.crop_jitter),
-        "background_crops": args.background_crops,
+        "background_crops": args.background_crops, "colour_prob": args.colour_aug,
         "encoder": None if args.encoder is None else ("" if args.encoder == "none" else args.encoder),
     }
     if args.object_crop and args.crop is None:

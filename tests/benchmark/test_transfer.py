@@ -107,5 +107,28 @@ def test_the_study_script_refuses_an_unknown_arm_before_any_work(tmp_path):
     proc = subprocess.run(["bash", str(ROOT / "scripts" / "transfer_study.sh")], capture_output=True, text=True,
                           env=env, timeout=60)
     assert proc.returncode == 2
-    assert "ARMS: unknown training '+glitter' of arm 'randomised+glitter'; expected +negatives" in proc.stderr
+    assert "ARMS: unknown training '+glitter' of arm 'randomised+glitter'; expected +negatives, +colour or both" in proc.stderr
+    assert not (tmp_path / "t").exists()
+
+
+def test_the_study_script_gives_each_arm_its_render_and_training_flags(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in ("STEPS", "NEGATIVES", "COLOUR", "PROFILE")}
+    env.update(DRY_RUN="1", ROOT=str(tmp_path / "t"),
+               ARMS="plain,plain+colour,randomised+negatives,no-effects+negatives+colour")
+    proc = subprocess.run(["bash", str(ROOT / "scripts" / "transfer_study.sh")], capture_output=True, text=True,
+                          env=env, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    lines = [line.split() for line in proc.stdout.splitlines()]
+    assert lines == [
+        ["plain:", "render", "duck;", "train", "pvnet", "--steps", "3000"],
+        ["plain+colour:", "render", "duck;", "train", "pvnet", "--steps", "3000", "--colour-aug", "0.8"],
+        ["randomised+negatives:", "render", "duck", "--randomise;", "train", "pvnet", "--steps", "3000",
+         "--background-crops", "0.2"],
+        ["no-effects+negatives+colour:", "render", "duck", "--randomise", "--effects", "none;", "train", "pvnet",
+         "--steps", "3000", "--background-crops", "0.2", "--colour-aug", "0.8"],
+    ]
+    env.update(ARMS="plain+colour", COLOUR="0.5", STEPS="7000")
+    out = subprocess.run(["bash", str(ROOT / "scripts" / "transfer_study.sh")], capture_output=True, text=True,
+                         env=env, timeout=60).stdout
+    assert out.split() == ["plain+colour:", "render", "duck;", "train", "pvnet", "--steps", "7000", "--colour-aug", "0.5"]
     assert not (tmp_path / "t").exists()

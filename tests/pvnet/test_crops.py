@@ -215,15 +215,38 @@ def test_background_crops_are_negatives_placed_off_the_object(duck_root, tmp_pat
     assert "has none (give --object-crop SIDE)" in capsys.readouterr().err
 
 
-def test_a_model_from_before_background_crops_resumes(duck_root, tmp_path) -> None:
-    """A checkpoint whose augmentation lacks the field reads it as 0: no difference for a resume."""
+def test_a_model_from_before_background_crops_and_colour_jitter_resumes(duck_root, tmp_path) -> None:
+    """A checkpoint whose augmentation lacks the fields reads them as their defaults (off): no difference for a
+    resume; a run that turns one on differs."""
     from pvbench.pvnet.train import added_setting_defaults, config_differences
 
+    added = ("background_crops", "colour_prob", "colour_gain", "colour_offset", "saturation")
     new = {"profile": {"augment": {**AugmentConfig().to_dict()}}}
-    old = {"profile": {"augment": {k: v for k, v in AugmentConfig().to_dict().items() if k != "background_crops"}}}
+    old = {"profile": {"augment": {k: v for k, v in AugmentConfig().to_dict().items() if k not in added}}}
     assert config_differences(old, new, added_setting_defaults()) == []
     new["profile"]["augment"]["background_crops"] = 0.2
     assert config_differences(old, new, added_setting_defaults()) == ["profile.augment.background_crops: (unset) -> 0.2"]
+    new["profile"]["augment"]["background_crops"] = 0.0
+    new["profile"]["augment"]["colour_prob"] = 0.8
+    assert config_differences(old, new, added_setting_defaults()) == ["profile.augment.colour_prob: (unset) -> 0.8"]
+
+
+def test_the_colour_jitter_is_a_training_option_of_any_profile(duck_root, tmp_path, capsys) -> None:
+    """``--colour-aug P`` needs no object-centric crops; it is recorded, and a bad share is refused by name before
+    anything is written."""
+    from pvbench.cli import main
+    from pvbench.pvnet.checkpoint import load_checkpoint
+
+    out = tmp_path / "m"
+    assert main(["train", "--profile", "tiny", "--data", str(duck_root), "--steps", "1", "--colour-aug", "0.8",
+                 "--out", str(out), "--no-progress"]) == 0
+    augment = load_checkpoint(out / "checkpoint.pt").meta.train_config["profile"]["augment"]
+    assert augment["colour_prob"] == 0.8 and augment["colour_gain"] == [0.6, 1.4]
+    bad = tmp_path / "bad"
+    assert main(["train", "--profile", "tiny", "--data", str(duck_root), "--steps", "1", "--colour-aug", "1.5",
+                 "--out", str(bad), "--no-progress"]) == 2
+    assert "augmentation 'colour_prob' must be in [0, 1], got 1.5" in capsys.readouterr().err
+    assert not (bad / "checkpoint.pt").exists()
 
 
 # --- the first pass places the crop ------------------------------------------------------------

@@ -233,6 +233,48 @@ def test_photometric_augmentation_leaves_geometry_alone() -> None:
     assert b[0].min() >= 0 and b[0].max() <= 255
 
 
+def test_the_colour_jitter_casts_colours_within_its_ranges_and_is_off_by_default() -> None:
+    from pvbench.pvnet.augment import colour_jitter
+
+    img = np.random.default_rng(0).integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    labels = np.zeros((120, 160), np.uint8)
+    labels[40:80, 50:100] = 1
+    kps = np.array([[[60.0, 50.0], [90.0, 70.0]]])
+    # off (every profile's default): not one draw more, so every sample stays as it was
+    rng_a, rng_b = np.random.default_rng(7), np.random.default_rng(7)
+    a = augment_sample(img, labels, kps, 0, (64, 64), AugmentConfig(), rng_a)
+    b = augment_sample(img, labels, kps, 0, (64, 64), AugmentConfig(colour_prob=0.0), rng_b)
+    assert AugmentConfig().colour_prob == 0.0 and np.array_equal(a[0], b[0]) and rng_a.random() == rng_b.random()
+    # on: the geometry is the same, the colours are not
+    c = augment_sample(img, labels, kps, 0, (64, 64), dataclasses.replace(GEOMETRY_ONLY, colour_prob=1.0),
+                       np.random.default_rng(7))
+    g = augment_sample(img, labels, kps, 0, (64, 64), GEOMETRY_ONLY, np.random.default_rng(7))
+    assert np.array_equal(c[1], g[1]) and np.array_equal(c[2], g[2]) and not np.array_equal(c[0], g[0])
+    # on a grey image the saturation does nothing: each channel is the grey times its gain plus its offset
+    cfg = AugmentConfig(colour_gain=(0.6, 1.4), colour_offset=25.0)
+    grey = np.full((8, 8, 3), 100.0, np.float32)
+    channel_means = []
+    for seed in range(200):
+        out = colour_jitter(grey, cfg, np.random.default_rng(seed))
+        assert out.shape == grey.shape and np.ptp(out.reshape(-1, 3), axis=0).max() < 1e-3  # one value per channel
+        channel_means.append(out[0, 0])
+    v = np.array(channel_means)
+    assert v.min() >= 0.6 * 100 - 25 - 1e-3 and v.max() <= 1.4 * 100 + 25 + 1e-3
+    assert v.min() < 50 and v.max() > 150  # the ranges are used
+    assert np.corrcoef(v[:, 0], v[:, 2])[0, 1] < 0.3  # each channel its own gain: a colour cast, not a brightness
+    # the saturation scales the colours about each pixel's grey: 0 makes the image grey
+    flat = AugmentConfig(saturation=(0.0, 0.0), colour_gain=(1.0, 1.0), colour_offset=0.0)
+    out = colour_jitter(img.astype(np.float32), flat, np.random.default_rng(1))
+    assert np.ptp(out, axis=2).max() < 1e-3
+    assert np.allclose(out[..., 0], img.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32), atol=1e-3)
+    for bad, match in ((dict(colour_prob=1.5), "'colour_prob' must be in \\[0, 1\\], got 1.5"),
+                       (dict(colour_gain=(1.4, 0.6)), "'colour_gain' must be \\(low, high\\)"),
+                       (dict(saturation=(-0.1, 1.0)), "'saturation' must be \\(low, high\\) with 0 <= low"),
+                       (dict(colour_offset=300.0), "'colour_offset' must be in \\[0, 255\\] levels, got 300.0")):
+        with pytest.raises(PvbenchError, match=match):
+            AugmentConfig(**bad)
+
+
 def test_augment_config_validates() -> None:
     with pytest.raises(PvbenchError, match="crop_prob"):
         AugmentConfig(crop_prob=1.5)
