@@ -12,7 +12,7 @@
 # rows ':search'; REFINE=joint scores the first three only, REFINE=contour the first two)) and `pvbench tables`.
 #
 #   bash scripts/benchmark_cpu.sh                       # everything (several hours on 2 cores)
-#   PARTS=duck:0 bash scripts/benchmark_cpu.sh          # one part: duck, seed 0 (about 90 minutes here)
+#   PARTS=duck:0 bash scripts/benchmark_cpu.sh          # one part: duck, seed 0 (80-90 minutes here)
 #   PARTS=duck:1,duck:2,cat:0 bash scripts/benchmark_cpu.sh
 #   PROFILE=tiny TRAIN_COUNT=24 TEST_COUNT=4 VC_STEPS=20 STEPS=40 PVBENCH_WORKSPACE=/tmp/b bash scripts/benchmark_cpu.sh
 #                                                       # a smoke run of the script (minutes)
