@@ -12,6 +12,12 @@ rate is no lower than the baseline's.
 
     python -m pvbench.benchmark.transfer ROOT plain randomised no-shadows ...   # Markdown to stdout
     python -m pvbench.benchmark.transfer ROOT ARMS... --csv FILE                # and the cells as CSV
+    python -m pvbench.benchmark.transfer ROOT randomised no-shadows ... --ablation randomised
+
+``--ablation REFERENCE`` adds the leave-one-out table: for every other arm and protocol, its rate minus
+REFERENCE's on the targets both scored (points), the targets it gained and lost, and McNemar's exact p.
+An arm that leaves one randomisation out of REFERENCE's set thus shows what that randomisation is worth
+(a negative difference: leaving it out costs that many points).
 
 ``ROOT/ARM/results/results.csv`` is each arm's ``pvbench evaluate`` output. An arm given as
 ``NAME=FILE`` reads FILE instead (a results CSV, plain or gzipped, for example the compact rows the
@@ -104,6 +110,51 @@ def transfer_rows(frames: dict[str, pd.DataFrame], method: str = "pvnet", baseli
     return rows
 
 
+def ablation_rows(frames: dict[str, pd.DataFrame], reference: str, method: str = "pvnet") -> list[dict]:
+    """Per arm other than ``reference``, per protocol both scored: (the arm's rate minus the reference's in
+    points, targets passed by the arm only, by the reference only, McNemar's p, targets compared), paired on
+    the targets both arms scored. An unknown ``reference`` is an error naming the arms there are."""
+    if reference not in frames:
+        raise PvbenchError(f"--ablation '{reference}': not one of the arms given ({', '.join(frames)})")
+    ref = frames[reference]
+    protocols = [p for p in ORDER if (ref["protocol"] == p).any()]
+    protocols += sorted(set(ref["protocol"].unique()) - set(protocols))
+    if not (ref["method"] == method).any():
+        raise PvbenchError(f"arm '{reference}': no rows of method '{method}' in its results")
+    rows = []
+    for arm, df in frames.items():
+        if arm == reference:
+            continue
+        cells = {}
+        for protocol in protocols:
+            a, b = _passes(df, method, protocol), _passes(ref, method, protocol)
+            common = a.index.intersection(b.index)
+            if not len(common):
+                continue
+            gained, lost, p = mcnemar(a[common].to_numpy(), b[common].to_numpy())
+            diff = float(100 * (a[common].mean() - b[common].mean()))
+            cells[protocol] = (diff, gained, lost, p, len(common))
+        rows.append({"arm": arm, "reference": reference, "cells": cells})
+    return rows
+
+
+def ablation_markdown(rows: list[dict], reference: str, method: str = "pvnet") -> str:
+    protocols = list(dict.fromkeys(p for row in rows for p in row["cells"]))
+    head = ["arm", *(f"{p}: points (+gained/-lost, p)" for p in protocols)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in rows:
+        cells = []
+        for p in protocols:
+            c = row["cells"].get(p)
+            cells.append("-" if c is None else f"{c[0]:+.1f} (+{c[1]}/-{c[2]}, p {c[3]:.2g})")
+        lines.append("| " + " | ".join([row["arm"], *cells]) + " |")
+    lines.append("")
+    lines.append(f"Each arm's 2D-projection rate minus the `{reference}` arm's, in points, on the targets both scored "
+                 f"(McNemar's exact test); an arm that leaves one randomisation out shows what it is worth: a "
+                 f"negative difference is what leaving it out costs. Poses: the `{method}` rows.")
+    return "\n".join(lines) + "\n"
+
+
 def markdown(rows: list[dict], baseline: str = "plain", method: str = "pvnet") -> str:
     protocols = list(rows[0]["cells"]) if rows else []
     head = ["arm", *(f"{p} 2D proj. %" for p in protocols), "robot / lm", f"lm vs {baseline} (points, p)", "goal"]
@@ -141,15 +192,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--method", default="pvnet",
                    help="the results' method whose poses are scored (pvnet: PnP's, the default; pvnet:search: "
                         "the rotation search's)")
-    p.add_argument("--baseline", default="plain")
+    p.add_argument("--baseline", default="plain",
+                   help="the arm whose `lm` rate the others must not fall below (plain)")
+    p.add_argument("--ablation", metavar="REFERENCE",
+                   help="also the leave-one-out table: every other arm against this one, per protocol")
     p.add_argument("--csv", type=Path, help="also write the cells as CSV")
     args = p.parse_args(argv)
     try:
-        rows = transfer_rows(load_arms(args.root, args.arms), args.method, args.baseline)
+        frames = load_arms(args.root, args.arms)
+        rows = transfer_rows(frames, args.method, args.baseline)
+        ablation = ablation_rows(frames, args.ablation, args.method) if args.ablation else None
     except PvbenchError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     sys.stdout.write(markdown(rows, args.baseline, args.method))
+    if ablation is not None:
+        sys.stdout.write("\n" + ablation_markdown(ablation, args.ablation, args.method))
     if args.csv:
         to_csv(rows, args.csv)
     return 0

@@ -132,3 +132,34 @@ def test_the_study_script_gives_each_arm_its_render_and_training_flags(tmp_path)
                          env=env, timeout=60).stdout
     assert out.split() == ["plain+colour:", "render", "duck;", "train", "pvnet", "--steps", "7000", "--colour-aug", "0.5"]
     assert not (tmp_path / "t").exists()
+
+
+def test_the_ablation_table_pairs_each_arm_with_the_reference(tmp_path, capsys):
+    n = 20
+    ones = lambda k, start=0: [0] * start + [1] * k + [0] * (n - k - start)  # noqa: E731
+    ref = _frame({"lm": ones(12), "robot-land": ones(10)})
+    # leaving something out: lm passes the same count but on other targets (4 gained, 4 lost); robot-land
+    # loses 6 of the reference's targets
+    out = _frame({"lm": ones(12, start=4), "robot-land": ones(4)})
+    rows = transfer.ablation_rows({"randomised": ref, "no-x": out, "same": ref}, "randomised")
+    assert [r["arm"] for r in rows] == ["no-x", "same"]
+    diff, gained, lost, p, common = rows[0]["cells"]["lm"]
+    assert (diff, gained, lost, common) == (0.0, 4, 4, 20) and p == pytest.approx(1.0)
+    diff, gained, lost, p, common = rows[0]["cells"]["robot-land"]
+    assert diff == pytest.approx(-30.0) and (gained, lost) == (0, 6)
+    from pvbench.benchmark.tables import mcnemar
+    assert p == pytest.approx(mcnemar(np.array(ones(4), bool), np.array(ones(10), bool))[2]) and p < 0.05
+    assert rows[1]["cells"]["robot-land"][:3] == (0.0, 0, 0)
+    text = transfer.ablation_markdown(rows, "randomised")
+    assert "| no-x | +0.0 (+4/-4, p 1) | -30.0 (+0/-6, p 0.031) |" in text
+    with pytest.raises(PvbenchError, match="--ablation 'gone': not one of the arms given \\(randomised, no-x\\)"):
+        transfer.ablation_rows({"randomised": ref, "no-x": out}, "gone")
+    # through the command line, after the transfer table
+    for arm, df in (("randomised", ref), ("no-x", out)):
+        (tmp_path / arm / "results").mkdir(parents=True)
+        df.to_csv(tmp_path / arm / "results" / "results.csv", index=False)
+    assert transfer.main([str(tmp_path), "randomised", "no-x", "--ablation", "randomised"]) == 0
+    text = capsys.readouterr().out
+    assert text.index("robot / lm") < text.index("| no-x | +0.0 (+4/-4, p 1) | -30.0 (+0/-6, p 0.031) |")
+    assert transfer.main([str(tmp_path), "randomised", "no-x", "--ablation", "plain"]) == 2
+    assert "--ablation 'plain'" in capsys.readouterr().err
