@@ -16,6 +16,8 @@
 #                   every randomisation but that one (the leave-one-out ablation)
 #   tabletop        --randomise --layout tabletop: objects dropped onto a textured plane, cameras on a shell
 #                   (25 images per drop, as BOP's: COUNT / 25 scenes)
+#   mixed           half the images plain (seed 1, poses of their own), half randomised (the randomised arm's
+#                   first COUNT / 2), pooled: the same count, both looks
 #   ARM+negatives   ARM's training set, trained with --background-crops NEGATIVES (0.2 unless set): a share of
 #                   the crops centred anywhere in the image, negatives for the whole-image pass
 #   ARM+colour      ARM's training set, trained with --colour-aug COLOUR (0.8 unless set): a share of the
@@ -40,7 +42,7 @@ cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
 PV="$VENV/bin/pvbench"
 PY="$VENV/bin/python"
-ALL_ARMS="plain,randomised,no-lights,no-shadows,no-ambient,no-materials,no-textures,no-effects,no-distractors,no-backdrop,tabletop"
+ALL_ARMS="plain,randomised,no-lights,no-shadows,no-ambient,no-materials,no-textures,no-effects,no-distractors,no-backdrop,tabletop,mixed"
 ARMS=${ARMS:-$ALL_ARMS}
 OBJECT=${OBJECT:-duck}
 PROFILE=${PROFILE:-cpu}
@@ -66,6 +68,7 @@ arm_flags() {
     no-distractors) echo "--randomise --distractor-count 0" ;;
     no-backdrop) echo "--randomise --no-backdrop" ;;
     tabletop) echo "--randomise --layout tabletop" ;;
+    mixed) echo "--randomise" ;;  # its randomised half's; the other half has the plain arm's
     *) return 1 ;;
   esac
 }
@@ -89,7 +92,11 @@ done
 if [ -n "${DRY_RUN:-}" ]; then  # each arm's render and training flags, and nothing run
   for arm in ${ARMS//,/ }; do
     f=$(arm_flags "${arm%%+*}"); t=$(train_flags "$(training "$arm")")
-    echo "$arm: render $OBJECT${f:+ $f}; train pvnet${STEPS:+ --steps $STEPS}${t:+ $t}"
+    if [ "${arm%%+*}" = mixed ]; then
+      echo "$arm: render $OBJECT --seed 1 --count $((COUNT / 2)), $OBJECT $f --count $((COUNT / 2)); train pvnet on both${STEPS:+ --steps $STEPS}${t:+ $t}"
+    else
+      echo "$arm: render $OBJECT${f:+ $f}; train pvnet${STEPS:+ --steps $STEPS}${t:+ $t}"
+    fi
   done
   exit 0
 fi
@@ -99,10 +106,22 @@ for arm in ${ARMS//,/ }; do
   base=${arm%%+*}  # the training set's arm (ARM+negatives trains on ARM's images)
   read -r -a flags <<< "$(arm_flags "$base")"
   read -r -a tflags <<< "$(train_flags "$(training "$arm")")"
+  count=$COUNT
   data="$ROOT/datasets/$OBJECT-train-$base"
   if [ "$base" = plain ] && [ -n "${DATA_PLAIN:-}" ]; then data=$DATA_PLAIN; fi
-  echo "== $(date -u +%T) $arm: training set $data (${flags[*]:-the defaults})"
-  "$PV" render --objects "$OBJECT" --occlusion 0:0.6 --split train --count "$COUNT" --out "$data" --workers 2 \
+  data_args=()
+  if [ "$base" = mixed ]; then  # the plain half first, then the randomised half below
+    count=$((COUNT / 2))
+    data="$ROOT/datasets/$OBJECT-train-randomised-half"
+    half="$ROOT/datasets/$OBJECT-train-plain-half"
+    echo "== $(date -u +%T) $arm: training set $half (the defaults, seed 1, $count images)"
+    "$PV" render --objects "$OBJECT" --occlusion 0:0.6 --split train --count "$count" --seed 1 --out "$half" \
+      --workers 2 --no-check
+    data_args=(--data "$half")
+  fi
+  data_args+=(--data "$data")
+  echo "== $(date -u +%T) $arm: training set $data (${flags[*]:-the defaults}, $count images)"
+  "$PV" render --objects "$OBJECT" --occlusion 0:0.6 --split train --count "$count" --out "$data" --workers 2 \
     --no-check "${flags[@]}"
   ws="$ROOT/$arm"
   mkdir -p "$ws/models"
@@ -111,7 +130,7 @@ for arm in ${ARMS//,/ }; do
   again=()
   [ -f "$out/checkpoint.pt" ] && again=(--resume)
   echo "== $(date -u +%T) $arm: pvnet${STEPS:+, $STEPS steps}${tflags[*]:+ (${tflags[*]})}"
-  "$PV" train --variant pvnet --objects "$OBJECT" --data "$data" --profile "$PROFILE" ${STEPS:+--steps "$STEPS"} \
+  "$PV" train --variant pvnet --objects "$OBJECT" "${data_args[@]}" --profile "$PROFILE" ${STEPS:+--steps "$STEPS"} \
     --out "$out" --no-progress "${tflags[@]}" "${again[@]}"
   if [ -f "$ws/results/results.csv" ]; then
     echo "== $(date -u +%T) $arm: already scored ($ws/results)"

@@ -163,3 +163,15 @@ def test_the_ablation_table_pairs_each_arm_with_the_reference(tmp_path, capsys):
     assert text.index("robot / lm") < text.index("| no-x | +0.0 (+4/-4, p 1) | -30.0 (+0/-6, p 0.031) |")
     assert transfer.main([str(tmp_path), "randomised", "no-x", "--ablation", "plain"]) == 2
     assert "--ablation 'plain'" in capsys.readouterr().err
+
+
+def test_the_mixed_arm_renders_half_plain_half_randomised_and_trains_on_both(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in ("STEPS", "NEGATIVES", "COLOUR", "PROFILE", "COUNT")}
+    env.update(DRY_RUN="1", ROOT=str(tmp_path / "t"), ARMS="mixed+negatives", COUNT="1600")
+    proc = subprocess.run(["bash", str(ROOT / "scripts" / "transfer_study.sh")], capture_output=True, text=True,
+                          env=env, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["mixed+negatives:", "render", "duck", "--seed", "1", "--count", "800,", "duck",
+                                   "--randomise", "--count", "800;", "train", "pvnet", "on", "both", "--steps", "3000",
+                                   "--background-crops", "0.2"]
+    assert not (tmp_path / "t").exists()
