@@ -74,11 +74,27 @@ def _passes(df: pd.DataFrame, method: str, protocol: str) -> pd.Series:
     return sub.set_index(["scene_id", "im_id", "gt_id"])["proj_pass"].astype(bool)
 
 
+def _protocols(frames) -> list[str]:
+    """The protocols of ``frames``: :data:`ORDER`'s first, then any other in name order."""
+    found = {p for f in frames for p in f["protocol"].unique()}
+    return [p for p in ORDER if p in found] + sorted(found - set(ORDER))
+
+
+def _paired(df: pd.DataFrame, ref: pd.DataFrame, method: str, protocol: str):
+    """``df``'s rate minus ``ref``'s on the targets both scored: (points, passed by ``df`` only, by ``ref``
+    only, McNemar's exact p, targets compared), or None where they share no target."""
+    a, b = _passes(df, method, protocol), _passes(ref, method, protocol)
+    common = a.index.intersection(b.index)
+    if not len(common):
+        return None
+    gained, lost, p = mcnemar(a[common].to_numpy(), b[common].to_numpy())
+    return float(100 * (a[common].mean() - b[common].mean())), gained, lost, p, len(common)
+
+
 def transfer_rows(frames: dict[str, pd.DataFrame], method: str = "pvnet", baseline: str = "plain") -> list[dict]:
     """One row per arm: per protocol the 2D-projection cell, the robot rates relative to `lm`, the `lm`
     difference to ``baseline`` (points, McNemar p on the targets both scored) and the goal's verdict."""
-    protocols = [p for p in ORDER if any((f["protocol"] == p).any() for f in frames.values())]
-    protocols += sorted({p for f in frames.values() for p in f["protocol"].unique()} - set(protocols))
+    protocols = _protocols(frames.values())
     base = frames.get(baseline)
     rows = []
     for arm, df in frames.items():
@@ -97,11 +113,9 @@ def transfer_rows(frames: dict[str, pd.DataFrame], method: str = "pvnet", baseli
         row["ratios"] = ratios
         row["lm_vs_base"] = None
         if base is not None and arm != baseline and lm is not None:
-            a, b = _passes(df, method, "lm"), _passes(base, method, "lm")
-            common = a.index.intersection(b.index)
-            if len(common):
-                _, _, p = mcnemar(a[common].to_numpy(), b[common].to_numpy())
-                row["lm_vs_base"] = (float(100 * (a[common].mean() - b[common].mean())), p, len(common))
+            paired = _paired(df, base, method, "lm")
+            if paired is not None:
+                row["lm_vs_base"] = (paired[0], paired[3], paired[4])
         robot_ok = bool(ratios) and len(ratios) == len([r for r in ROBOT if r in row["cells"]]) and all(
             r >= WITHIN for r in ratios.values())
         lm_ok = row["lm_vs_base"] is None or bool(row["lm_vs_base"][0] >= 0)
@@ -117,8 +131,6 @@ def ablation_rows(frames: dict[str, pd.DataFrame], reference: str, method: str =
     if reference not in frames:
         raise PvbenchError(f"--ablation '{reference}': not one of the arms given ({', '.join(frames)})")
     ref = frames[reference]
-    protocols = [p for p in ORDER if (ref["protocol"] == p).any()]
-    protocols += sorted(set(ref["protocol"].unique()) - set(protocols))
     if not (ref["method"] == method).any():
         raise PvbenchError(f"arm '{reference}': no rows of method '{method}' in its results")
     rows = []
@@ -126,14 +138,10 @@ def ablation_rows(frames: dict[str, pd.DataFrame], reference: str, method: str =
         if arm == reference:
             continue
         cells = {}
-        for protocol in protocols:
-            a, b = _passes(df, method, protocol), _passes(ref, method, protocol)
-            common = a.index.intersection(b.index)
-            if not len(common):
-                continue
-            gained, lost, p = mcnemar(a[common].to_numpy(), b[common].to_numpy())
-            diff = float(100 * (a[common].mean() - b[common].mean()))
-            cells[protocol] = (diff, gained, lost, p, len(common))
+        for protocol in _protocols([ref]):
+            paired = _paired(df, ref, method, protocol)
+            if paired is not None:
+                cells[protocol] = paired
         rows.append({"arm": arm, "reference": reference, "cells": cells})
     return rows
 
